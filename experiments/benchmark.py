@@ -66,12 +66,12 @@ def box_side(n_agents: int) -> float:
     return 7.0 * float(np.sqrt(n_agents))
 
 
-def make_bench_env(n_agents: int, obs_mode: str, scenario: str, max_steps: int):
+def make_bench_env(n_agents: int, obs_mode: str, scenario: str, max_steps: int, infos: str = "full"):
     import flockenv
 
     half = box_side(n_agents) / 2.0
     return flockenv.parallel_env(scenario=scenario, n_agents=n_agents, obs_mode=obs_mode,
-                                 initial_states="random", max_steps=max_steps,
+                                 initial_states="random", max_steps=max_steps, infos=infos,
                                  init_low=(-half, -half), init_high=(half, half))
 
 
@@ -313,8 +313,8 @@ class BatchedBench:
 class ParallelBench:
     """A :class:`~flockenv.env.FlockingEnv` (ParallelEnv, per-agent dicts) with random actions, for timing."""
 
-    def __init__(self, n_agents: int, scenario: str, seed: int = 0) -> None:
-        self.env = make_bench_env(n_agents, "flat", scenario, max_steps=10**7)
+    def __init__(self, n_agents: int, scenario: str, seed: int = 0, infos: str = "full") -> None:
+        self.env = make_bench_env(n_agents, "flat", scenario, max_steps=10**7, infos=infos)
         self.env.reset(seed=seed)
         rng = np.random.default_rng(seed)
         u_max = np.asarray(self.env.scenario.u_max, dtype=np.float32)
@@ -365,18 +365,23 @@ def bench_scale(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     for n in args.scale_sizes:
         par, bat = ParallelBench(n, args.scenario), BatchedBench(1, n, args.scenario)
-        par_rates, bat_rates, par_cpu, bat_cpu = [], [], [], []
-        for _ in range(args.repeats):  # alternate, so both see the same load
+        lean = ParallelBench(n, args.scenario, infos="minimal")
+        par_rates, bat_rates, lean_rates, par_cpu, bat_cpu = [], [], [], [], []
+        for _ in range(args.repeats):  # alternate, so all see the same load
             par_rates.append(par.rate(args.min_time, par_cpu))
+            lean_rates.append(lean.rate(args.min_time))
             bat_rates.append(bat.rate(args.min_time, bat_cpu))
-        p, b = statistics.median(par_rates), statistics.median(bat_rates)
+        p, b, lm = statistics.median(par_rates), statistics.median(bat_rates), statistics.median(lean_rates)
         rows.append({"n_agents": n, "parallel_steps_per_s": p, "parallel_ms_per_step": 1e3 / p,
+                     "parallel_minimal_infos_steps_per_s": lm,
                      "batched_steps_per_s": b, "batched_ms_per_step": 1e3 / b,
                      "parallel_cpu_steps_per_s": statistics.median(par_cpu),
                      "batched_cpu_steps_per_s": statistics.median(bat_cpu),
                      "batched_over_parallel": b / p, "neighbour_search": "dense" if bat.venv.dense else "kdtree",
-                     "parallel_all_steps_per_s": par_rates, "batched_all_steps_per_s": bat_rates})
-        print(f"  N={n:5d}: ParallelEnv {p:9.1f} steps/s, batched B=1 {b:9.1f} steps/s", file=sys.stderr, flush=True)
+                     "parallel_all_steps_per_s": par_rates, "parallel_minimal_infos_all_steps_per_s": lean_rates,
+                     "batched_all_steps_per_s": bat_rates})
+        print(f"  N={n:5d}: ParallelEnv {p:9.1f} steps/s (minimal infos {lm:9.1f}), batched B=1 {b:9.1f} steps/s",
+              file=sys.stderr, flush=True)
     sizes = [r["n_agents"] for r in rows]
     nlogn = [s * np.log(s) for s in sizes]
     fits: dict[str, Any] = {}
@@ -393,6 +398,7 @@ def bench_scale(args: argparse.Namespace) -> dict[str, Any]:
         fits[kind]["no_faster_than_n_log_n"] = bool(fits[kind][key] <= fits["n_log_n"][key] + 1e-9)
     table = format_table(rows, [("n_agents", "N", "d"), ("parallel_steps_per_s", "ParallelEnv steps/s", ".1f"),
                                 ("parallel_ms_per_step", "ms/step", ".3f"),
+                                ("parallel_minimal_infos_steps_per_s", "ParallelEnv infos='minimal'", ".1f"),
                                 ("batched_steps_per_s", "batched B=1 steps/s", ".1f"),
                                 ("batched_ms_per_step", "ms/step", ".3f"),
                                 ("batched_over_parallel", "batched/Parallel", ".1f"),
@@ -553,14 +559,18 @@ def bench_compare(args: argparse.Namespace) -> dict[str, Any]:
 
 def _compare_single(args: argparse.Namespace, other: OtherSimulators, n: int) -> dict[str, Any]:
     par, bat = ParallelBench(n, args.scenario), BatchedBench(1, n, args.scenario)
-    rates: dict[str, list[float]] = {"mpe2": [], "parallel": [], "batched": []}
-    for _ in range(args.repeats):  # alternate the three
+    lean = ParallelBench(n, args.scenario, infos="minimal")
+    rates: dict[str, list[float]] = {"mpe2": [], "parallel": [], "parallel_minimal_infos": [], "batched": []}
+    for _ in range(args.repeats):  # alternate the four
         rates["mpe2"].append(other("mpe2", n_agents=n, min_time=args.min_time))
         rates["parallel"].append(par.rate(args.min_time))
+        rates["parallel_minimal_infos"].append(lean.rate(args.min_time))
         rates["batched"].append(bat.rate(args.min_time))
     med = {k: statistics.median(v) for k, v in rates.items()}
     rows = [{"env": "MPE2 simple_spread ParallelEnv", "steps_per_s": med["mpe2"], "ratio": 1.0},
             {"env": "FlockingEnv ParallelEnv", "steps_per_s": med["parallel"], "ratio": med["parallel"] / med["mpe2"]},
+            {"env": "FlockingEnv ParallelEnv, infos='minimal'", "steps_per_s": med["parallel_minimal_infos"],
+             "ratio": med["parallel_minimal_infos"] / med["mpe2"]},
             {"env": "BatchedFlockingEnv B=1", "steps_per_s": med["batched"], "ratio": med["batched"] / med["mpe2"]}]
     for row in rows:
         row["agent_steps_per_s"] = row["steps_per_s"] * n
@@ -568,7 +578,8 @@ def _compare_single(args: argparse.Namespace, other: OtherSimulators, n: int) ->
         rows, [("env", "env", "s"), ("steps_per_s", "steps/s", ".1f"), ("agent_steps_per_s", "agent-steps/s", ".0f"),
                ("ratio", "x MPE2", ".2f")])
     return {"n_agents": n, "rows": rows, "all_steps_per_s": rates, "parallel_over_mpe2": rows[1]["ratio"],
-            "batched_over_mpe2": rows[2]["ratio"], "table": table}
+            "parallel_minimal_infos_over_mpe2": rows[2]["ratio"], "batched_over_mpe2": rows[3]["ratio"],
+            "table": table}
 
 
 def _compare_batched(args: argparse.Namespace, other: OtherSimulators, n: int) -> dict[str, Any]:

@@ -1,7 +1,9 @@
 """Train one parameter-shared RL policy (PPO or SAC, stable-baselines3) on a flockenv scenario.
 
-Every robot of B env copies is one row of a :class:`~flockenv.sb3_vec.SwarmVecEnv`, so one
-network acts for all robots. Observations (and rewards, for learning only) are normalised with
+Every robot of B env copies is one row of the training VecEnv (by default a
+:class:`~flockenv.vector.BatchedFlockingEnv`, which steps all copies in one numpy call; ``--vec-env swarm``
+takes a :class:`~flockenv.sb3_vec.SwarmVecEnv` of FlockingEnvs, with the same observations and rewards), so
+one network acts for all robots. Observations (and rewards, for learning only) are normalised with
 ``VecNormalize``. The output folder (printed at the end; an earlier one is never overwritten)
 holds ``model.zip``, ``vecnormalize.pkl`` (observation statistics), ``config.json`` (this run's
 settings and the env kwargs), ``progress.csv`` (SB3's logger, plus ``flocking/*``: the episode
@@ -40,8 +42,10 @@ from experiments.io import output_dir, write_json
 from experiments.rollout import run_episode
 from flockenv.rewards import RewardConfig
 from flockenv.sb3_vec import SwarmVecEnv
+from flockenv.vector import BatchedFlockingEnv
 
 ALGOS = ("ppo", "sac")
+VEC_ENVS = ("auto", "batched", "swarm")
 SUMMARY_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final")
 
 
@@ -70,6 +74,10 @@ class TrainConfig:
     """RewardConfig overrides."""
     normalize_obs: bool = True
     normalize_reward: bool = True
+    vec_env: str = "auto"
+    """Training VecEnv: "batched" (:class:`~flockenv.vector.BatchedFlockingEnv`, one numpy step for all
+    copies), "swarm" (:class:`~flockenv.sb3_vec.SwarmVecEnv`, one FlockingEnv per copy) or "auto" (batched
+    unless the env options need FlockingEnv, e.g. sensor noise). Both give the same observations and rewards."""
     curriculum: bool = False
     curriculum_agents: list[int] = field(default_factory=list)
     """Swarm sizes of the stages before the full N (default: about N / 2)."""
@@ -114,6 +122,8 @@ class TrainConfig:
             raise ValueError(f"initial_states must be 'random' or 'paper', got {self.initial_states!r}")
         if self.total_timesteps < 1 or self.n_envs < 1:
             raise ValueError("total_timesteps and n_envs must be >= 1")
+        if self.vec_env not in VEC_ENVS:
+            raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if not 0.0 < self.curriculum_fraction < 1.0:
@@ -336,10 +346,21 @@ def make_model(cfg: TrainConfig, venv: VecNormalize, tensorboard_log: str | None
                tensorboard_log=tensorboard_log, device="cpu")
 
 
+def make_training_venv(kind: str, copies: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
+    """``copies`` swarms of ``env_kwargs`` as one VecEnv of B * N rows: batched, swarm or auto (see TrainConfig)."""
+    if kind in ("batched", "auto"):
+        try:
+            return BatchedFlockingEnv(n_envs=copies, seed=seed, **env_kwargs)
+        except ValueError:
+            if kind == "batched":
+                raise
+    return SwarmVecEnv(n_envs=copies, seed=seed, **env_kwargs)
+
+
 def make_venv(cfg: TrainConfig, n_agents: int, copies: int, seed: int,
               previous: VecNormalize | None = None) -> VecNormalize:
-    """A normalised SwarmVecEnv; with ``previous``, continue its running statistics."""
-    venv = SwarmVecEnv(n_envs=copies, seed=seed, **cfg.env_kwargs(n_agents))
+    """A normalised training VecEnv (``cfg.vec_env``); with ``previous``, continue its running statistics."""
+    venv = make_training_venv(cfg.vec_env, copies, seed, cfg.env_kwargs(n_agents))
     norm = VecNormalize(venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma)
     if previous is not None:
         norm.obs_rms, norm.ret_rms = previous.obs_rms, previous.ret_rms
@@ -474,6 +495,8 @@ def main(argv: list[str] | None = None) -> Path:
                    help='scenario fields, JSON values, e.g. init_high="[12,12]"')
     p.add_argument("--reward", nargs="*", default=[], metavar="KEY=VALUE", help="RewardConfig weights")
     p.add_argument("--no-normalize-reward", action="store_true")
+    p.add_argument("--vec-env", default=d.vec_env, choices=VEC_ENVS,
+                   help="training VecEnv: batched (one numpy step for all copies), swarm (FlockingEnv per copy), auto")
     p.add_argument("--curriculum", action="store_true", help="smaller swarms first, then the full N")
     p.add_argument("--curriculum-agents", type=int, nargs="+", default=[])
     p.add_argument("--curriculum-fraction", type=float, default=d.curriculum_fraction)
@@ -503,7 +526,8 @@ def main(argv: list[str] | None = None) -> Path:
         n_agents=a.n_agents, initial_states=a.initial_states, episode_steps=a.episode_steps, dt=a.dt,
         dynamics=a.dynamics, max_neighbours=a.max_neighbours, max_obstacles=a.max_obstacles,
         scenario_options=parse_pairs(a.scenario_option), reward=parse_pairs(a.reward),
-        normalize_reward=not a.no_normalize_reward, curriculum=a.curriculum, curriculum_agents=a.curriculum_agents,
+        normalize_reward=not a.no_normalize_reward, vec_env=a.vec_env, curriculum=a.curriculum,
+        curriculum_agents=a.curriculum_agents,
         curriculum_fraction=a.curriculum_fraction, learning_rate=a.learning_rate,
         lr_schedule=a.lr_schedule, gamma=a.gamma, n_steps=a.n_steps,
         batch_size=a.batch_size, n_epochs=a.n_epochs, ent_coef=a.ent_coef, log_std_init=a.log_std_init,

@@ -100,12 +100,13 @@ class Unicycle:
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         psi, v, omega = x[..., 2], x[..., 3], x[..., 4]
-        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (5,)))
-        out[..., 0] = x[..., 0] + self.dt * np.cos(psi) * v  # eq. (30)
-        out[..., 1] = x[..., 1] + self.dt * np.sin(psi) * v
-        out[..., 2] = psi + self.dt * omega
-        out[..., 3] = v + self.dt * u[..., 0] / self.mass
-        out[..., 4] = omega + self.dt * u[..., 1] / self.inertia
+        dt = self.dt
+        out = np.empty(x.shape if x.shape[:-1] == u.shape[:-1] else np.broadcast_shapes(x.shape, u.shape[:-1] + (5,)))
+        out[..., 0] = x[..., 0] + dt * np.cos(psi) * v  # eq. (30)
+        out[..., 1] = x[..., 1] + dt * np.sin(psi) * v
+        out[..., 2] = psi + dt * omega
+        out[..., 3] = v + dt * u[..., 0] / self.mass
+        out[..., 4] = omega + dt * u[..., 1] / self.inertia
         return out
 
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +130,11 @@ class Unicycle:
 
     def velocity(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x)
-        return x[..., 3:4] * np.stack([np.cos(x[..., 2]), np.sin(x[..., 2])], axis=-1)
+        out = np.empty(x.shape[:-1] + (2,))  # v [cos(psi), sin(psi)]
+        np.cos(x[..., 2], out=out[..., 0])
+        np.sin(x[..., 2], out=out[..., 1])
+        out *= x[..., 3:4]
+        return out
 
     def heading(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x)[..., 2]

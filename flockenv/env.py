@@ -12,21 +12,25 @@ from pettingzoo import ParallelEnv
 
 from flockenv import metrics, scenarios
 from flockenv.dynamics import Dynamics, make_dynamics
-from flockenv.geometry import (
-    beta_agents,
-    lookahead_reference,
-    neighbour_pairs,
-    rotate_to_body,
-    sigma_map_scalar,
+from flockenv.features import (
+    DENSE_MAX_AGENTS,
+    NEIGHBOUR_FEATURES,
+    OBSTACLE_FEATURES,
+    TARGET_FEATURES,
+    Geometry,
+    flat_observations,
+    nearest_beta,
+    reward_terms,
+    swarm_geometry,
 )
+from flockenv.geometry import beta_agents, lookahead_reference, rotate_to_body, sigma_map_scalar
 from flockenv.render import SwarmRenderer
 from flockenv.rewards import RewardConfig
 from flockenv.scenarios import Scenario, initial_states, make_scenario
 
 OBS_MODES = ("flat", "local")
-NEIGHBOUR_FEATURES = 6  # per neighbour in the flat observation
-OBSTACLE_FEATURES = 4  # per beta-agent in the flat observation
-TARGET_FEATURES = 4
+INFO_MODES = ("full", "minimal")
+__all__ = ["FlockingEnv", "INFO_MODES", "NEIGHBOUR_FEATURES", "OBSTACLE_FEATURES", "OBS_MODES", "TARGET_FEATURES"]
 
 
 class FlockingEnv(ParallelEnv, EzPickle):
@@ -87,6 +91,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
     ``saturated``, ``saturation_count``; swarm metrics ``t``, ``J_q`` (eq. 31), ``d_a``,
     ``d_o``, ``n_edges`` (undirected), ``connected``, ``centroid_to_target`` (inf without a target, like
     ``d_a``/``d_o`` without a pair: NaN would make equal infos compare unequal, e.g. in PettingZoo's seed test).
+    ``infos="minimal"`` gives empty dicts instead (but ``episode`` at the end): building N dicts a step
+    is the largest cost of a large swarm's step (about 60% at N = 1000); the swarm metrics stay
+    available through :meth:`swarm_metrics`.
 
     ## Arguments
     | argument | default | meaning |
@@ -106,6 +113,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     | position_noise | 0.0 | std [m] of Gaussian noise on sensed positions (own and neighbours') |
     | state_noise | 0.0 | std of Gaussian noise on the other sensed states (psi [rad], v [m/s], omega [rad/s]) |
     | actuator_noise | 0.0 | std of Gaussian noise added to the commanded inputs before saturation |
+    | infos | "full" | "full" (the entries above) or "minimal" (empty dicts but the end-of-episode summary) |
     | **options | | Scenario fields: obstacles, target, d, r_c, r_beta, d_beta, d_l, u_max, ... |
 
     >>> import flockenv
@@ -124,12 +132,12 @@ class FlockingEnv(ParallelEnv, EzPickle):
                  dynamics: str = "unicycle", max_neighbours: int | None = None,
                  max_obstacles: int | None = None, reward: RewardConfig | None = None,
                  transient_skip: float = 5.0, position_noise: float = 0.0, state_noise: float = 0.0,
-                 actuator_noise: float = 0.0, **options: Any) -> None:
+                 actuator_noise: float = 0.0, infos: str = "full", **options: Any) -> None:
         EzPickle.__init__(self, scenario=scenario, n_agents=n_agents, initial_states=initial_states,
                           obs_mode=obs_mode, dt=dt, max_steps=max_steps, render_mode=render_mode,
                           position_noise=position_noise, state_noise=state_noise, actuator_noise=actuator_noise,
                           dynamics=dynamics, max_neighbours=max_neighbours, max_obstacles=max_obstacles,
-                          reward=reward, transient_skip=transient_skip, **options)
+                          reward=reward, transient_skip=transient_skip, infos=infos, **options)
         overrides = dict(options)
         if n_agents is not None:
             overrides["n_agents"] = n_agents
@@ -141,7 +149,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if infos not in INFO_MODES:
+            raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
         self.obs_mode = obs_mode
+        self.info_mode = infos
         self.render_mode = render_mode
         self.model: Dynamics = make_dynamics(dynamics, sc.dt, sc.mass, sc.inertia, sc.u_max)
         self.dt = sc.dt
@@ -180,9 +191,12 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._agent_set = frozenset(self.possible_agents)
+        self._dense = n <= DENSE_MAX_AGENTS  # neighbour search: dense distances for small swarms, kd-tree above
         self.agents: list[str] = []
         u_max = np.asarray(sc.u_max, dtype=np.float32)
         self._u_max = np.asarray(sc.u_max, dtype=float)
+        self._u_low = -self._u_max
         self._action_space = gymnasium.spaces.Box(-u_max, u_max, dtype=np.float32)
         self._observation_space = self._make_observation_space()
         nx = self.model.state_dim
@@ -194,6 +208,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._rng = np.random.default_rng()
         self._renderer = SwarmRenderer(render_mode) if render_mode is not None else None
         self._x = np.zeros((n, nx))
+        self._geo: Geometry | None = None
 
     # ------------------------------------------------------------------ spaces
 
@@ -245,7 +260,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._actions_log: list[np.ndarray] = []
         self._times_log = [0.0]
         self._update_geometry()
-        self._target_dist_prev = self._target_distance()
         if self._renderer is not None:
             self._renderer.reset()
         observations = self._observations()
@@ -256,19 +270,22 @@ class FlockingEnv(ParallelEnv, EzPickle):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         u = self._action_array(actions)
-        saturated = np.any(np.abs(u) > self._u_max, axis=1)
         if self.actuator_noise > 0:  # the actuator adds noise, then saturates
-            u = u + self._rng.normal(0.0, self.actuator_noise, u.shape)
-        u_applied = np.clip(u, -self._u_max, self._u_max)
+            u_applied = np.clip(u + self._rng.normal(0.0, self.actuator_noise, u.shape), -self._u_max, self._u_max)
+            saturated = np.any(np.abs(u) > self._u_max, axis=1)
+        else:
+            u_applied = np.minimum(np.maximum(u, self._u_low), self._u_max)  # saturation (np.clip, fewer calls)
+            saturated = (u_applied != u).any(axis=1)
         self._saturation_count += saturated
         self._x = self.model.step(self._x, u_applied)  # eq. (30)
         self._steps += 1
         self._t = self._steps * self.dt
-        self._states_log.append(self._x.copy())
+        self._states_log.append(self._x)  # never written in place: each step makes a new array
         self._actions_log.append(u_applied)
         self._times_log.append(self._t)
+        target_dist_prev = self._geo.target_dist
         self._update_geometry()
-        reward, terms, collided = self._rewards(u_applied)
+        reward, terms, collided = self._rewards(u_applied, target_dist_prev)
         terminated = bool(self.reward_config.terminate_on_collision and collided.any())
         truncated = self._steps >= self.max_steps and not terminated
         observations = self._observations()
@@ -278,7 +295,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             for agent in self.agents:
                 infos[agent]["episode"] = summary
         agents = self.agents
-        rewards = dict(zip(agents, np.asarray(reward, dtype=float).tolist(), strict=True))
+        rewards = dict(zip(agents, reward.tolist(), strict=True))
         terminations = dict.fromkeys(agents, terminated)
         truncations = dict.fromkeys(agents, truncated)
         if terminated or truncated:
@@ -292,8 +309,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
         if self._renderer is None:
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
+        nbrs = self._geo.nbrs
         return self._renderer.draw(self.model.position(self._x), self.model.heading(self._x),
-                                   (self._pair_i, self._pair_j), self._obstacles, self._target, self._t)
+                                   (nbrs.pair_i, nbrs.pair_j), self._obstacles, self._target, self._t)
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -311,6 +329,13 @@ class FlockingEnv(ParallelEnv, EzPickle):
         actions = np.stack(self._actions_log) if self._actions_log else np.zeros((0, len(self._x), 2))
         return np.asarray(self._times_log), np.stack(self._states_log), actions
 
+    def swarm_metrics(self) -> dict[str, Any]:
+        """The swarm entries of the infos for the current states (t, J_q, d_a, d_o, n_edges, connected,
+        centroid_to_target), whatever ``infos`` is."""
+        if self._geo is None:
+            raise RuntimeError("swarm_metrics() before reset(); call reset() first")
+        return self._swarm_infos()
+
     def episode_summary(self) -> metrics.EpisodeSummary:
         """Table 1's metrics of the episode so far (:func:`flockenv.metrics.episode_summary`)."""
         t, states, actions = self.trajectory()
@@ -321,25 +346,28 @@ class FlockingEnv(ParallelEnv, EzPickle):
     # ------------------------------------------------------------------ internals
 
     def _action_array(self, actions: dict[str, Any]) -> np.ndarray:
+        """The actions as an (N, m) float array in agent order; ``ValueError`` naming the agent on bad input."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict from agent name to action, got {type(actions).__name__}")
+        n, m = self.scenario.n_agents, self.model.input_dim
+        if len(actions) == n and actions.keys() == self._agent_set:  # fast path: every agent, one conversion
+            try:
+                values = np.asarray(list(actions.values()), dtype=float)
+            except (TypeError, ValueError):
+                values = None
+            if values is not None and values.shape == (n, m) and np.isfinite(values).all():
+                if list(actions) == self.possible_agents:
+                    return values
+                u = np.empty((n, m))
+                u[[self.agent_index[a] for a in actions]] = values
+                return u
         unknown = [a for a in actions if a not in self.agent_index]
         if unknown:
             raise ValueError(f"actions for unknown agent(s) {unknown}; live agents are {self.agents[:3]}...")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"no action for agent(s) {missing[:5]}{'...' if len(missing) > 5 else ''}")
-        m = self.model.input_dim
-        u = np.zeros((self.scenario.n_agents, m))
-        if not actions:
-            return u
-        try:  # fast path: one conversion and one check for the whole swarm
-            values = np.asarray(list(actions.values()), dtype=float)
-        except (TypeError, ValueError):
-            values = None
-        if values is not None and values.shape == (len(actions), m) and np.isfinite(values).all():
-            u[[self.agent_index[a] for a in actions]] = values
-            return u
+        u = np.zeros((n, m))
         for agent, action in actions.items():  # slow path: find the offending agent
             try:
                 a = np.asarray(action, dtype=float)
@@ -353,35 +381,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
         return u
 
     def _update_geometry(self) -> None:
+        """The :class:`~flockenv.features.Geometry` of the current states (graph, beta-agents, eq. 17)."""
         sc = self.scenario
-        q = self.model.position(self._x)
-        self._q = q
-        self._pair_i, self._pair_j = neighbour_pairs(q, sc.r_c)
-        self._pair_dist = np.linalg.norm(q[self._pair_j] - q[self._pair_i], axis=-1)
-        if self.n_obstacles:
-            self._beta_points, self._beta_dist = beta_agents(q, self._obstacles)
-        else:
-            self._beta_points = np.zeros((len(q), 0, 2))
-            self._beta_dist = np.zeros((len(q), 0))
-
-    def _target_distance(self) -> np.ndarray:
-        if self._target is None:
-            return np.zeros(len(self._x))
-        return np.linalg.norm(self._target - self._q, axis=-1)
-
-    def _nearest_beta(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Indices (N, k) of the k nearest detected obstacles (eq. 21) and a mask."""
-        n = len(self._x)
-        if k == 0 or self.n_obstacles == 0:
-            return np.zeros((n, k), dtype=np.int64), np.zeros((n, k), dtype=bool)
-        order = np.argsort(self._beta_dist, axis=1, kind="stable")[:, :k]
-        dist = np.take_along_axis(self._beta_dist, order, axis=1)
-        mask = dist <= self.scenario.r_beta
-        if order.shape[1] < k:
-            pad = k - order.shape[1]
-            order = np.pad(order, ((0, 0), (0, pad)))
-            mask = np.pad(mask, ((0, 0), (0, pad)))
-        return order, mask
+        self._geo = swarm_geometry(self.model, self._x, sc.n_agents, sc.r_c, self.max_neighbours, self._obstacles,
+                                   self._target, sc.d_l, self._dense)
 
     def _sensed(self, x: np.ndarray) -> np.ndarray:
         """A noisy measurement of states (..., n): Gaussian noise on positions and on the other states."""
@@ -391,22 +394,19 @@ class FlockingEnv(ParallelEnv, EzPickle):
         return x + noise
 
     def _observations(self) -> dict[str, Any]:
-        sc, model = self.scenario, self.model
-        x, q = self._x, self._q
-        n, k, ko = len(x), self.max_neighbours, self.max_obstacles
-        from flockenv.vector import flat_observations, nearest_from_pairs  # here: vector.py imports this module
-
-        # who is sensed: decided by the true positions; the K nearest of the edges found in _update_geometry
-        nb_idx, nb_dist = nearest_from_pairs(n, self._pair_i, self._pair_j, self._pair_dist, k)
+        sc, model, geo = self.scenario, self.model, self._geo
+        x, q = self._x, geo.q
+        n, ko = len(x), self.max_obstacles
         if self.obs_mode == "flat" and not (self.position_noise > 0 or self.state_noise > 0):
-            obs = flat_observations(model, x, nb_idx, nb_dist, self._beta_points, self._beta_dist, self._target,
-                                    sc, ko)  # the batched env's builder: same features, fewer numpy calls
+            obs = flat_observations(model, x, geo, sc, ko)  # the batched env's builder
             return dict(zip(self.agents, obs, strict=True))
+        # who is sensed: decided by the true positions; the K nearest neighbours and beta-agents of the geometry
+        nb_idx, nb_dist = geo.nbrs.nb_idx, geo.nbrs.nb_dist
         nb_mask = nb_idx >= 0
         safe_nb = np.where(nb_mask, nb_idx, 0)
-        ob_idx, ob_mask = self._nearest_beta(ko)
+        ob_idx, ob_mask = nearest_beta(geo.beta_dist, ko, sc.r_beta)  # eq. (21)
         rows = np.arange(n)[:, None]
-        beta_pts = self._beta_points[rows, ob_idx] if self.n_obstacles else np.zeros((n, ko, 2))
+        beta_pts = geo.beta_points[rows, ob_idx] if self.n_obstacles else np.zeros((n, ko, 2))
         has_target = self._target is not None
         x_nb = x[safe_nb]  # (N, K, n): what each agent senses of its neighbours
         if self.position_noise > 0 or self.state_noise > 0:
@@ -439,7 +439,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         rel_v = rotate_to_body(model.velocity(x_nb) - vel[:, None], heading[:, None])
         nb_feat = np.concatenate([rel_q, rel_v, ((nb_dist - sc.d) / sc.d)[..., None], nb_mask[..., None]], axis=-1)
         nb_feat = np.where(nb_mask[..., None], nb_feat, 0.0)
-        ob_dist = np.take_along_axis(self._beta_dist, ob_idx, axis=1) if self.n_obstacles else np.zeros((n, ko))
+        ob_dist = np.take_along_axis(geo.beta_dist, ob_idx, axis=1) if self.n_obstacles else np.zeros((n, ko))
         if self.n_obstacles and (self.position_noise > 0 or self.state_noise > 0):  # from the noisy position
             ob_dist = np.linalg.norm(q[:, None] - self._obstacles[ob_idx, :2], axis=-1) - self._obstacles[ob_idx, 2]
         rel_b = rotate_to_body(beta_pts - q[:, None], heading[:, None])
@@ -455,36 +455,37 @@ class FlockingEnv(ParallelEnv, EzPickle):
                              axis=1).astype(np.float32)
         return {a: obs[i] for i, a in enumerate(self.agents)}
 
-    def _rewards(self, u: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
-        from flockenv.vector import reward_terms  # here: vector.py imports this module
-
-        dist = self._target_distance()
-        terms, collided = reward_terms(self.model, self._x, u, self._pair_i, self._pair_j, self._pair_dist,
-                                       self._beta_points, self._beta_dist, self._target, dist,
-                                       self._target_dist_prev, self.scenario, self.reward_config,
-                                       self._sigma_d, self._sigma_d_beta)
-        self._target_dist_prev = dist
+    def _rewards(self, u: np.ndarray, target_dist_prev: np.ndarray
+                 ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        terms, collided = reward_terms(self.model, self._x, u, self._geo, target_dist_prev, self.scenario,
+                                       self.reward_config, self._sigma_d, self._sigma_d_beta)
         return sum(terms.values()), terms, collided > 0
 
-    def _infos(self, saturated: np.ndarray, terms: dict[str, np.ndarray] | None) -> dict[str, dict]:
-        sc = self.scenario
-        dist = self._pair_dist
-        d_o = metrics.min_distance(self._beta_dist[self._beta_dist <= sc.r_beta])  # = metrics.min_obstacle_distance
-        swarm = {
+    def _swarm_infos(self) -> dict[str, Any]:
+        """The swarm metrics of the current states (every agent's info holds them)."""
+        sc, geo = self.scenario, self._geo
+        nbrs = geo.nbrs
+        bd = geo.beta_dist
+        return {
             "t": self._t,
-            "J_q": metrics.irregularity_of_distances(dist, sc.d),  # eq. (31)
-            "d_a": metrics.min_distance(dist),
-            "d_o": d_o,
-            "n_edges": len(dist) // 2,
-            "connected": metrics.graph_is_connected(len(self._x), self._pair_i, self._pair_j),
-            "centroid_to_target": (float(np.linalg.norm(self._q.mean(axis=0) - self._target))
+            "J_q": metrics.irregularity_of_distances(nbrs.pair_dist, sc.d),  # eq. (31)
+            "d_a": float(nbrs.swarm_min[0]),  # = metrics.min_distance(pair_dist)
+            "d_o": float(np.where(bd <= sc.r_beta, bd, np.inf).min()) if bd.size else float("inf"),
+            "n_edges": len(nbrs.pair_i) // 2,
+            "connected": metrics.graph_is_connected(len(self._x), nbrs.pair_i, nbrs.pair_j),
+            "centroid_to_target": (float(np.linalg.norm(geo.q.mean(axis=0) - self._target))
                                    if self._target is not None else float("inf")),  # not NaN: infos stay comparable
         }
+
+    def _infos(self, saturated: np.ndarray, terms: dict[str, np.ndarray] | None) -> dict[str, dict]:
+        if self.info_mode == "minimal":
+            return {agent: {} for agent in self.agents}
+        swarm = self._swarm_infos()
         # per-agent entries built from Python lists: indexing numpy arrays element by element is slow at large N
-        name_of = self.possible_agents.__getitem__
-        nbrs = self._pair_j.tolist()
-        starts = np.searchsorted(self._pair_i, np.arange(len(self._x) + 1)).tolist()
-        neighbours = [list(map(name_of, nbrs[a:b])) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        nbrs = self._geo.nbrs
+        names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
+        ends = np.cumsum(np.bincount(nbrs.pair_i, minlength=len(self._x))).tolist()
+        neighbours = [names[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
         sat = np.asarray(saturated, dtype=bool).tolist()
         count = self._saturation_count.tolist()
         per_agent = zip(self.agents, neighbours, sat, count, strict=True)

@@ -29,23 +29,30 @@ def sigma_map_gradient(z: np.ndarray, epsilon: float) -> np.ndarray:
     return epsilon * z / np.sqrt(1.0 + epsilon**2 * np.sum(z * z, axis=-1, keepdims=True))
 
 
-def neighbour_pairs(q: np.ndarray, r_c: float) -> tuple[np.ndarray, np.ndarray]:
+def neighbour_pairs(q: np.ndarray, r_c: float, return_distance: bool = False):
     """Ordered pairs (i, j), i != j, with ``|q_i - q_j| < r_c`` (edge set E(q), Sec. 2.2).
 
-    Returns index arrays ``(i, j)`` holding every edge in both directions, sorted by i.
+    Returns index arrays ``(i, j)`` holding every edge in both directions, sorted by (i, j), and
+    with ``return_distance=True`` also their distances ``|q_j - q_i|`` (what ``np.linalg.norm`` gives).
     """
     q = np.asarray(q, dtype=float)
-    if len(q) < 2:
+    n = len(q)
+    if n < 2:
         empty = np.zeros(0, dtype=np.int64)
-        return empty, empty
-    pairs = cKDTree(q).query_pairs(r_c, output_type="ndarray")
-    if len(pairs):
-        dist = np.linalg.norm(q[pairs[:, 0]] - q[pairs[:, 1]], axis=1)
-        pairs = pairs[dist < r_c]  # query_pairs includes r_c itself; E(q) is strict
-    i = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
-    j = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
-    order = np.lexsort((j, i))
-    return i[order], j[order]
+        return (empty, empty, np.zeros(0)) if return_distance else (empty, empty)
+    pairs = cKDTree(q).query_pairs(r_c, output_type="ndarray")  # each edge once, a < b
+    a, b = pairs[:, 0], pairs[:, 1]
+    key = np.concatenate([a * n + b, b * n + a])  # both directions, sorted by (i, j) through one key
+    key.sort()
+    i, j = np.divmod(key, n)
+    qx, qy = q[:, 0].copy(), q[:, 1].copy()
+    dx = qx.take(j) - qx.take(i)
+    dy = qy.take(j) - qy.take(i)
+    dist = np.sqrt(dx * dx + dy * dy)  # = np.linalg.norm(q[j] - q[i], axis=-1), bit for bit
+    keep = dist < r_c  # query_pairs includes r_c itself; E(q) is strict
+    if not keep.all():
+        i, j, dist = i[keep], j[keep], dist[keep]
+    return (i, j, dist) if return_distance else (i, j)
 
 
 def neighbour_lists(n: int, i: np.ndarray, j: np.ndarray) -> list[np.ndarray]:
@@ -88,21 +95,35 @@ def beta_agents(q: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.nd
     """
     q = np.asarray(q, dtype=float)
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-    rel = q[:, None, :] - obstacles[None, :, :2]
-    dist_centre = np.linalg.norm(rel, axis=-1)
-    safe = np.where(dist_centre > 0, dist_centre, 1.0)
-    direction = np.where(dist_centre[..., None] > 0, rel / safe[..., None], np.array([1.0, 0.0]))
-    points = obstacles[None, :, :2] + obstacles[None, :, 2:3] * direction
-    return points, dist_centre - obstacles[None, :, 2]
+    centres, radius = obstacles[None, :, :2], obstacles[:, 2]
+    rel = q[:, None, :] - centres
+    sq = rel * rel
+    dist_centre = np.sqrt(sq[..., 0] + sq[..., 1])  # = np.linalg.norm(rel, axis=-1), bit for bit
+    if dist_centre.all():
+        points = rel / dist_centre[..., None]
+    else:  # an agent exactly at a centre: any boundary point is nearest; take the one along +x
+        safe = np.where(dist_centre > 0, dist_centre, 1.0)
+        points = np.where(dist_centre[..., None] > 0, rel / safe[..., None], np.array([1.0, 0.0]))
+    points *= radius[:, None]
+    points += centres  # q_o + r_o (q - q_o) / |q - q_o|
+    return points, dist_centre - radius
 
 
-def lookahead_reference(q: np.ndarray, q_r: np.ndarray, d_l: float) -> np.ndarray:
-    """Virtual position reference of eq. (17): q_r if within d_l, else d_l towards it."""
+def lookahead_reference(q: np.ndarray, q_r: np.ndarray, d_l: float, return_distance: bool = False):
+    """Virtual position reference of eq. (17): q_r if within d_l, else d_l towards it.
+
+    With ``return_distance=True`` also returns ``|q_r - q|`` (...,).
+    """
     q = np.asarray(q, dtype=float)
     rel = np.asarray(q_r, dtype=float) - q
-    dist = np.linalg.norm(rel, axis=-1, keepdims=True)
+    sq = rel * rel
+    dist = np.sqrt(sq[..., 0:1] + sq[..., 1:2])  # = np.linalg.norm(rel, axis=-1, keepdims=True), bit for bit
     far = dist > d_l
-    return np.where(far, q + d_l * rel / np.where(far, dist, 1.0), np.broadcast_to(q_r, q.shape))
+    if far.all():
+        ref = q + d_l * rel / dist
+    else:
+        ref = np.where(far, q + d_l * rel / np.where(far, dist, 1.0), np.broadcast_to(q_r, q.shape))
+    return (ref, dist[..., 0]) if return_distance else ref
 
 
 def rotate_to_body(vectors: np.ndarray, heading: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ from scipy.sparse.csgraph import connected_components
 from flockenv.geometry import beta_agents, neighbour_pairs
 
 _DENSE_MAX_AGENTS = 128  # above this, per-step kd-trees beat dense pairwise distances
-_DENSE_MAX_NODES = 64  # up to this, graph_is_connected uses a dense reachability matrix instead of scipy
+_BFS_MAX_NODES = 200  # up to this, graph_is_connected searches in Python instead of calling scipy
 
 
 def _positions(x: np.ndarray) -> np.ndarray:
@@ -45,7 +45,10 @@ def edge_distances(q: np.ndarray, r_c: float) -> np.ndarray:
 
 def irregularity_of_distances(dist: np.ndarray, d: float) -> float:
     """J_q of eq. (31) from the edge distances |q_ij|; NaN when there is no edge."""
-    return float(np.mean((np.asarray(dist) - d) ** 2)) if len(dist) else float("nan")
+    if not len(dist):
+        return float("nan")
+    e = np.asarray(dist, dtype=float) - d
+    return float(np.add.reduce(e * e) / len(e))  # = np.mean((dist - d) ** 2), bit for bit, fewer calls
 
 
 def min_distance(dist: np.ndarray) -> float:
@@ -89,14 +92,21 @@ def graph_is_connected(n: int, i: np.ndarray, j: np.ndarray) -> bool:
         return True
     if len(i) < n - 1:  # a connected graph has at least n - 1 edges
         return False
-    if n <= _DENSE_MAX_NODES:  # small graphs: boolean reachability by repeated squaring (scipy costs ~0.2 ms a call)
-        reach = np.eye(n, dtype=np.float32)
-        reach[i, j] = reach[j, i] = 1.0
-        while True:  # at most ceil(log2(n)) + 1 squarings
-            nxt = np.minimum(reach @ reach, 1.0)
-            if np.array_equal(nxt, reach):
-                return bool(reach[0].all())
-            reach = nxt
+    if n <= _BFS_MAX_NODES:  # small graphs: a depth-first search in Python (scipy costs ~0.2 ms a call)
+        adjacent: list[list[int]] = [[] for _ in range(n)]
+        for a, b in zip(np.asarray(i).tolist(), np.asarray(j).tolist(), strict=True):
+            adjacent[a].append(b)
+            adjacent[b].append(a)
+        seen = [False] * n
+        seen[0] = True
+        stack, reached = [0], 1
+        while stack:
+            for b in adjacent[stack.pop()]:
+                if not seen[b]:
+                    seen[b] = True
+                    reached += 1
+                    stack.append(b)
+        return reached == n
     graph = coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
     return bool(connected_components(graph, directed=False)[0] == 1)
 

@@ -7,22 +7,10 @@ the model's batched ``step`` (:mod:`flockenv.dynamics`, eq. 30): no physics copy
 ``FlockingEnv`` per swarm and no per-agent dicts.
 
 Its observations and rewards are those of :class:`~flockenv.env.FlockingEnv` with
-``obs_mode="flat"`` for the same states and actions: both are built by the helpers of this
-module from :mod:`flockenv.geometry` (sigma-map, beta-agents, look-ahead reference, body
-frame), :mod:`flockenv.rewards` and :mod:`flockenv.metrics`:
-
-* :func:`dense_neighbours` -- neighbours from dense pairwise distances (B, N, N), for small N;
-* :func:`kdtree_neighbours` -- the same from one ``cKDTree`` per swarm
-  (:func:`~flockenv.geometry.neighbour_pairs`, :func:`nearest_from_pairs`), O(N log N) per swarm,
-  for large N;
-* :func:`nearest_beta` -- the K_o nearest detected beta-agents (eq. 21);
-* :func:`flat_observations` -- the flat egocentric observation (see ``FlockingEnv``'s table);
-* :func:`reward_terms` -- every reward term of :class:`~flockenv.rewards.RewardConfig`.
-
-All of them take "flat" arrays over M = B * N robots, neighbours given by *global* row indices,
-so that a single swarm (B = 1) is the special case ``FlockingEnv`` needs. They import neither
-``FlockingEnv`` nor stable-baselines3 at call time, so ``FlockingEnv`` can call them too (with a
-function-level import: this module imports ``flockenv.env``).
+``obs_mode="flat"`` for the same states and actions: both envs build them with the helpers of
+:mod:`flockenv.features` (:func:`~flockenv.features.swarm_geometry`,
+:func:`~flockenv.features.flat_observations`, :func:`~flockenv.features.reward_terms`), which
+this module re-exports under their old names.
 
 >>> from flockenv.vector import BatchedFlockingEnv
 >>> venv = BatchedFlockingEnv(n_envs=4, scenario="free_flocking", n_agents=8, initial_states="random", seed=0)
@@ -36,15 +24,13 @@ function-level import: this module imports ``flockenv.env``).
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-try:  # the helpers below work without stable-baselines3 (FlockingEnv can use them); BatchedFlockingEnv needs it
+try:  # BatchedFlockingEnv needs stable-baselines3; importing this module does not
     from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 except ImportError:  # pragma: no cover - exercised only without the "rl" extra
     VecEnv = object
@@ -52,310 +38,28 @@ except ImportError:  # pragma: no cover - exercised only without the "rl" extra
 
 from flockenv import metrics
 from flockenv.dynamics import Dynamics
-from flockenv.env import NEIGHBOUR_FEATURES, OBSTACLE_FEATURES, TARGET_FEATURES, FlockingEnv
-from flockenv.geometry import (
-    beta_agents,
-    lookahead_reference,
-    neighbour_pairs,
-    rotate_to_body,
-    sigma_map,
-    sigma_map_scalar,
+from flockenv.env import FlockingEnv
+from flockenv.features import (  # noqa: F401 - re-exported: the per-step helpers lived here before
+    DENSE_MAX_AGENTS,
+    Geometry,
+    Neighbours,
+    dense_neighbours,
+    flat_observations,
+    kdtree_neighbours,
+    nearest_beta,
+    nearest_from_pairs,
+    observation_size,
+    reward_terms,
+    swarm_geometry,
 )
-from flockenv.rewards import INPUT_WEIGHTS, TERM_NAMES, RewardConfig
+from flockenv.geometry import sigma_map_scalar
+from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario, initial_states
 
-DENSE_MAX_AGENTS = 64
-"""``neighbour_search="auto"`` uses dense pairwise distances up to this swarm size, kd-trees above."""
-DENSE_CHUNK_ELEMENTS = 1 << 21
-"""Dense distances are computed for blocks of swarms of at most this many (B * N * N) entries (memory cap)."""
 BLOCK_ROWS = 4096
 """A step handles the swarms in blocks of about this many robots (rows): the arrays of a block stay in cache."""
 
 SWARM_METRICS = ("t", "J_q", "d_a", "d_o", "n_edges", "centroid_to_target")
-
-
-# ------------------------------------------------------------------ geometry
-
-
-# Gathers use np.take on flat indices: with numpy 2.x it is several times faster than fancy indexing
-# (x[idx] with an (M, K) index, x[rows, cols]) and gives the same values.
-
-
-@functools.lru_cache(maxsize=64)
-def _row_starts(m: int, width: int) -> np.ndarray:
-    """``arange(m)[:, None] * width`` (read-only, cached): flat index of each row's first entry."""
-    col = np.arange(m)[:, None] * width
-    col.flags.writeable = False
-    return col
-
-
-@functools.lru_cache(maxsize=64)
-def _offsets(n_swarms: int, n_agents: int) -> np.ndarray:
-    """``b * N`` of every row (M, 1) (read-only, cached): local -> global robot index."""
-    off = np.repeat(np.arange(n_swarms) * n_agents, n_agents)[:, None]
-    off.flags.writeable = False
-    return off
-
-
-@dataclass
-class Neighbours:
-    """Proximity graph and nearest neighbours of M = B * N robots, with global row indices.
-
-    ``pair_i``, ``pair_j``: every edge of E(q) (centre distance < r_c, Sec. 2.2) in both
-    directions, sorted by (i, j) -- the order of :func:`~flockenv.geometry.neighbour_pairs`;
-    ``pair_dist``: their centre distances ``|q_j - q_i|``; ``nb_idx`` (M, K): the K nearest
-    neighbours within r_c, nearest first, -1 pads; ``nb_dist`` (M, K): their distances, inf pads;
-    ``swarm_min`` (B,): each swarm's smallest edge distance, i.e. d_a (inf without an edge).
-    """
-
-    pair_i: np.ndarray
-    pair_j: np.ndarray
-    pair_dist: np.ndarray
-    nb_idx: np.ndarray
-    nb_dist: np.ndarray
-    swarm_min: np.ndarray
-
-
-def dense_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
-    """:class:`Neighbours` of swarms ``q`` (B, N, 2) from dense pairwise distances (B, N, N).
-
-    Same edges, distances and neighbour order as the kd-tree functions of :mod:`flockenv.geometry`
-    (a distance is ``sqrt(dx^2 + dy^2)``, bit for bit what ``np.linalg.norm`` gives).
-    Costs O(B N^2); blocks of swarms cap the memory at :data:`DENSE_CHUNK_ELEMENTS` entries.
-    """
-    q = np.asarray(q, dtype=float)
-    B, N, _ = q.shape
-    chunk = max(1, DENSE_CHUNK_ELEMENTS // (N * N))
-    if B > chunk:
-        starts = range(0, B, chunk)
-        return _concat_neighbours([dense_neighbours(q[s:s + chunk], r_c, k) for s in starts], [s * N for s in starts])
-    M = B * N
-    qx, qy = q[..., 0], q[..., 1]
-    dx = qx[:, None, :] - qx[:, :, None]  # [b, i, j] = q_j - q_i
-    dy = qy[:, None, :] - qy[:, :, None]
-    dist = np.sqrt(dx * dx + dy * dy)
-    per_swarm = dist.reshape(B, N * N)
-    per_swarm[:, ::N + 1] = np.inf  # no self-edges
-    flat = np.flatnonzero(per_swarm < r_c)  # row-major: sorted by (b, i, j)
-    pair_i = flat // N  # b * N + i
-    pair_j = pair_i - pair_i % N + flat % N  # b * N + j
-    pair_dist = per_swarm.reshape(-1)[flat]
-    smin = per_swarm.min(axis=1)
-    swarm_min = np.where(smin < r_c, smin, np.inf)
-    if k == 0 or N < 2:
-        return Neighbours(pair_i, pair_j, pair_dist, np.full((M, k), -1, dtype=np.int64), np.full((M, k), np.inf),
-                          swarm_min)
-    rows = per_swarm.reshape(M, N)
-    kk = min(k, N)
-    order = rows.argsort(axis=1, kind="stable")[:, :kk]
-    nb_dist = np.take(rows, order + _row_starts(M, N))
-    valid = nb_dist < r_c
-    nb_idx = np.where(valid, order + _offsets(B, N), -1)
-    nb_dist[~valid] = np.inf
-    if kk < k:
-        nb_idx = np.pad(nb_idx, ((0, 0), (0, k - kk)), constant_values=-1)
-        nb_dist = np.pad(nb_dist, ((0, 0), (0, k - kk)), constant_values=np.inf)
-    return Neighbours(pair_i, pair_j, pair_dist, nb_idx, nb_dist, swarm_min)
-
-
-def kdtree_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
-    """:class:`Neighbours` of swarms ``q`` (B, N, 2) from a kd-tree per swarm: O(N log N) each.
-
-    The edges are :func:`~flockenv.geometry.neighbour_pairs`' (what ``FlockingEnv`` uses); the K nearest
-    neighbours are taken from those edges (:func:`nearest_from_pairs`), which saves the second tree and
-    the k-NN query of :func:`~flockenv.geometry.nearest_neighbours` and gives the same lists.
-    """
-    q = np.asarray(q, dtype=float)
-    B, N, _ = q.shape
-    parts = []
-    for b in range(B):
-        qb = q[b]
-        i, j = neighbour_pairs(qb, r_c)
-        dist = np.linalg.norm(qb[j] - qb[i], axis=-1)
-        nb_idx, nb_dist = nearest_from_pairs(N, i, j, dist, k)
-        parts.append(Neighbours(i, j, dist, nb_idx, nb_dist, np.array([metrics.min_distance(dist)])))
-    return _concat_neighbours(parts, [b * N for b in range(B)])
-
-
-def nearest_from_pairs(n: int, i: np.ndarray, j: np.ndarray, dist: np.ndarray, k: int
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """The k nearest neighbours (n, k) of each agent, nearest first, from all edges (i, j) with distances ``dist``.
-
-    Same result as :func:`~flockenv.geometry.nearest_neighbours` for the edges of
-    :func:`~flockenv.geometry.neighbour_pairs` (equal distances are ordered by j); -1 and inf pad.
-    """
-    idx = np.full((n, k), -1, dtype=np.int64)
-    nd = np.full((n, k), np.inf)
-    if k == 0 or len(i) == 0:
-        return idx, nd
-    order = np.lexsort((j, dist, i))  # by agent, then distance
-    i_s = i[order]
-    rank = np.arange(len(i)) - np.searchsorted(i_s, i_s)  # position within the agent's group
-    keep = rank < k
-    rows, cols = i_s[keep], rank[keep]
-    idx[rows, cols] = j[order][keep]
-    nd[rows, cols] = dist[order][keep]
-    return idx, nd
-
-
-def _concat_neighbours(parts: list[Neighbours], offsets: list[int]) -> Neighbours:
-    if len(parts) == 1 and offsets[0] == 0:
-        return parts[0]
-    pairs = list(zip(parts, offsets, strict=True))
-    return Neighbours(
-        pair_i=np.concatenate([p.pair_i + o for p, o in pairs]),
-        pair_j=np.concatenate([p.pair_j + o for p, o in pairs]),
-        pair_dist=np.concatenate([p.pair_dist for p in parts]),
-        nb_idx=np.concatenate([np.where(p.nb_idx >= 0, p.nb_idx + o, -1) for p, o in pairs]),
-        nb_dist=np.concatenate([p.nb_dist for p in parts]),
-        swarm_min=np.concatenate([p.swarm_min for p in parts]),
-    )
-
-
-def nearest_beta(beta_dist: np.ndarray, k: int, r_beta: float) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (M, k) of the k nearest obstacles by beta-agent distance and a mask of the detected ones (eq. 21).
-
-    ``beta_dist`` (M, K) are the centre-to-boundary distances of :func:`~flockenv.geometry.beta_agents`;
-    an obstacle is detected when its distance is <= r_beta. Missing entries are index 0, mask False.
-    """
-    order, _, mask = _nearest_beta(beta_dist, k, r_beta)
-    return order, mask
-
-
-def _nearest_beta(beta_dist: np.ndarray, k: int, r_beta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`nearest_beta` and the flat indices ``row * K + order`` into (M, K) arrays."""
-    n, kb = beta_dist.shape
-    if k == 0 or kb == 0:
-        zeros = np.zeros((n, k), dtype=np.int64)
-        return zeros, zeros, np.zeros((n, k), dtype=bool)
-    order = beta_dist.argsort(axis=1, kind="stable")[:, :k]
-    flat = order + _row_starts(n, kb)
-    mask = np.take(beta_dist, flat) <= r_beta
-    if order.shape[1] < k:
-        pad = ((0, 0), (0, k - order.shape[1]))
-        order, flat, mask = np.pad(order, pad), np.pad(flat, pad), np.pad(mask, pad)
-    return order, flat, mask
-
-
-def observation_size(max_neighbours: int, max_obstacles: int) -> int:
-    """Length of the flat observation: own state (2), K neighbours, K_o beta-agents, target."""
-    return 2 + NEIGHBOUR_FEATURES * max_neighbours + OBSTACLE_FEATURES * max_obstacles + TARGET_FEATURES
-
-
-def flat_observations(model: Dynamics, x: np.ndarray, nb_idx: np.ndarray, nb_dist: np.ndarray,
-                      beta_points: np.ndarray, beta_dist: np.ndarray, target: np.ndarray | None,
-                      scenario: Scenario, max_obstacles: int, target_dist: np.ndarray | None = None,
-                      look: np.ndarray | None = None) -> np.ndarray:
-    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 of every robot (``FlockingEnv``'s table).
-
-    :param x: states (M, n) of M robots (one or several swarms stacked).
-    :param nb_idx: (M, K) row indices into ``x`` of the nearest neighbours (-1 pads), ``nb_dist`` their distances.
-    :param beta_points: beta-agents (M, K_all, 2) and ``beta_dist`` (M, K_all) of
-        :func:`~flockenv.geometry.beta_agents` on all obstacles.
-    :param target: the gamma-agent (2,) or None.
-    :param target_dist: ``|q^r - q|`` (M,) and ``look`` the look-ahead reference (eq. 17), if already computed.
-    """
-    sc = scenario
-    q = model.position(x)
-    m, k, ko = len(x), nb_idx.shape[1], max_obstacles
-    with_beta = ko > 0 and beta_dist.shape[1] > 0
-    with_target = target is not None
-    # every world-frame vector of the observation, expressed in the body frame in one call:
-    # per neighbour its relative position and velocity (interleaved), then beta-agents, then the target
-    vec = np.empty((m, 2 * k + (ko if with_beta else 0) + with_target, 2))
-    if k:
-        nb_mask = nb_idx >= 0
-        safe = np.where(nb_mask, nb_idx, 0)
-        qv = np.concatenate([q, model.velocity(x)], axis=1)  # (M, 4): q, p
-        np.subtract(np.take(qv, safe, axis=0), qv[:, None], out=vec[:, :2 * k].reshape(m, k, 4))
-    if with_beta:
-        _, ob_flat, ob_mask = _nearest_beta(beta_dist, ko, sc.r_beta)
-        np.subtract(np.take(beta_points.reshape(-1, 2), ob_flat, axis=0), q[:, None], out=vec[:, 2 * k:2 * k + ko])
-    if with_target:
-        if look is None:
-            look = lookahead_reference(q, target, sc.d_l)  # eq. (17)
-        if target_dist is None:
-            target_dist = np.linalg.norm(target - q, axis=-1)
-        np.subtract(look, q, out=vec[:, -1])
-    body = rotate_to_body(vec, model.heading(x)[:, None])
-    out = np.empty((m, observation_size(k, ko)))
-    out[:, 0:2] = model.body_features(x)
-    end = 2 + NEIGHBOUR_FEATURES * k
-    if k:
-        nb = out[:, 2:end].reshape(m, k, NEIGHBOUR_FEATURES)  # a view
-        nb[..., 0:4] = body[:, :2 * k].reshape(m, k, 4)
-        nb[..., 4] = (nb_dist - sc.d) / sc.d
-        nb[..., 5] = 1.0
-        np.copyto(nb, 0.0, where=~nb_mask[..., None])  # missing neighbours are zero with mask 0
-    if ko:
-        ob = out[:, end:end + OBSTACLE_FEATURES * ko].reshape(m, ko, OBSTACLE_FEATURES)
-        if with_beta:
-            ob[..., 0:2] = body[:, 2 * k:2 * k + ko]
-            ob[..., 2] = (np.take(beta_dist, ob_flat) - sc.d_beta) / max(sc.d_beta, 1e-9)
-            ob[..., 3] = 1.0
-            np.copyto(ob, 0.0, where=~ob_mask[..., None])
-        else:
-            ob[...] = 0.0
-    tg = out[:, out.shape[1] - TARGET_FEATURES:]
-    if with_target:
-        tg[:, 0:2] = body[:, -1]
-        tg[:, 2] = target_dist / 100.0
-        tg[:, 3] = 1.0
-    else:
-        tg[...] = 0.0
-    return out.astype(np.float32)
-
-
-def reward_terms(model: Dynamics, x: np.ndarray, u: np.ndarray, pair_i: np.ndarray, pair_j: np.ndarray,
-                 pair_dist: np.ndarray, beta_points: np.ndarray, beta_dist: np.ndarray,
-                 target: np.ndarray | None, target_dist: np.ndarray | None,
-                 target_dist_prev: np.ndarray | None, scenario: Scenario, weights: RewardConfig,
-                 sigma_d: float, sigma_d_beta: float, look: np.ndarray | None = None
-                 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Every reward term (M,) of :class:`~flockenv.rewards.RewardConfig` and the collision count (M,).
-
-    ``u`` (M, m) are the applied (saturated) inputs, ``pair_i``, ``pair_j``, ``pair_dist`` the edges of the
-    proximity graph (rows of ``x``, sorted by i) and their distances, ``sigma_d = sigma_eps(d)`` and
-    ``sigma_d_beta = sigma_eps(d_beta)`` (eq. 8),
-    ``target_dist`` and ``target_dist_prev`` the distances to the target after and before the step.
-    The reward is ``sum(terms.values())``, in :data:`~flockenv.rewards.TERM_NAMES` order.
-    """
-    sc, w = scenario, weights
-    n = len(x)
-    i, j = pair_i, pair_j
-    count = np.bincount(i, minlength=n)
-    denom = np.maximum(count, 1)
-    q = model.position(x)
-    dev = sigma_map(np.take(q, j, axis=0) - np.take(q, i, axis=0), sc.epsilon) - sigma_d  # eq. (9)
-    terms = dict.fromkeys(TERM_NAMES, _zeros(n))
-    terms["lattice"] = -w.lattice * np.bincount(i, dev**2, minlength=n) / denom
-    terms["isolation"] = -w.isolation * (count == 0)
-    if target is not None:
-        if look is None:
-            look = lookahead_reference(q, target, sc.d_l)  # eq. (17)
-        terms["goal"] = -w.goal * ((look - q) ** 2).sum(axis=-1)  # eq. (20), position part
-        terms["progress"] = w.progress * (target_dist_prev - target_dist)
-    vel_feat = x[:, 3:5] if x.shape[1] == 5 else model.velocity(x)
-    dv = np.take(vel_feat, i, axis=0) - np.take(vel_feat, j, axis=0)
-    terms["alignment"] = -w.alignment * np.bincount(i, (dv**2).sum(axis=-1), minlength=n) / denom
-    collided = np.bincount(i, pair_dist < w.collision_radius, minlength=n)
-    if beta_dist.shape[1]:
-        detected = beta_dist <= sc.r_beta  # eq. (21)
-        sig = sigma_map(q[:, None] - beta_points, sc.epsilon)
-        short = np.maximum(0.0, sigma_d_beta - sig)  # eq. (24), (26)
-        terms["obstacle"] = -w.obstacle * np.where(detected, short**2, 0.0).sum(axis=1)
-        collided = collided + (beta_dist < w.collision_radius).sum(axis=1)
-    terms["effort"] = -w.effort * (u**2) @ INPUT_WEIGHTS
-    terms["collision"] = -w.collision * collided
-    return terms, collided
-
-
-@functools.lru_cache(maxsize=64)
-def _zeros(n: int) -> np.ndarray:
-    """A read-only zero vector (n,) for switched-off reward terms (shared, never written)."""
-    z = np.zeros(n)
-    z.flags.writeable = False
-    return z
 
 
 # ------------------------------------------------------------------ the VecEnv
@@ -503,7 +207,7 @@ class BatchedFlockingEnv(VecEnv):
         self._u_sq_sum = np.zeros(M)
         self._d_a = np.full(B, np.inf)
         self._d_o = np.full(B, np.inf)
-        self._block_geos: list[dict[str, Any]] | None = None  # geometry of each block's current states
+        self._block_geos: list[Geometry] | None = None  # geometry of each block's current states
         self._t_start = time.time()
         self._started = False
         if seed is not None:
@@ -643,7 +347,7 @@ class BatchedFlockingEnv(VecEnv):
         B, N = self.n_swarms, self.n_agents
         count, sq = np.zeros(B, dtype=np.int64), np.zeros(B)
         for (_, swarms), geo in zip(self._blocks, self._block_geos, strict=True):
-            nbrs = geo["nbrs"]
+            nbrs = geo.nbrs
             swarm = nbrs.pair_i // N
             nb = swarms.stop - swarms.start
             count[swarms] = np.bincount(swarm, minlength=nb)
@@ -700,56 +404,35 @@ class BatchedFlockingEnv(VecEnv):
             raise ValueError(f"action of row {r} (swarm {b}, robot_{i}) is not finite: {u[r]}")
         return u
 
-    def _observe(self, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    def _observe(self, x: np.ndarray) -> tuple[np.ndarray, Geometry]:
         """Observations and geometry of the robots ``x`` (b' * N, n) of some whole swarms."""
         sc = self.scenario
-        N = self.n_agents
-        q = self.model.position(x)
-        qs = q.reshape(-1, N, 2)
-        k = self.max_neighbours
-        nbrs = dense_neighbours(qs, sc.r_c, k) if self.dense else kdtree_neighbours(qs, sc.r_c, k)
-        if len(self._obstacles):
-            beta_points, beta_dist = beta_agents(q, self._obstacles)
-        else:
-            beta_points, beta_dist = np.zeros((len(x), 0, 2)), np.zeros((len(x), 0))
-        if self._target is not None:
-            look = lookahead_reference(q, self._target, sc.d_l)  # eq. (17)
-            rel = self._target - q
-            target_dist = np.sqrt((rel * rel).sum(axis=-1))  # = np.linalg.norm(rel, axis=-1), bit for bit
-        else:
-            look, target_dist = None, np.zeros(len(x))
-        obs = flat_observations(self.model, x, nbrs.nb_idx, nbrs.nb_dist, beta_points, beta_dist, self._target,
-                                sc, self.max_obstacles, target_dist=target_dist, look=look)
-        geo = {"nbrs": nbrs, "beta_points": beta_points, "beta_dist": beta_dist, "look": look,
-               "target_dist": target_dist}
-        return obs, geo
+        geo = swarm_geometry(self.model, x, self.n_agents, sc.r_c, self.max_neighbours, self._obstacles,
+                             self._target, sc.d_l, self.dense)
+        return flat_observations(self.model, x, geo, sc, self.max_obstacles), geo
 
     def _advance(self, block: tuple[slice, slice], u: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray, dict[str, Any]]:
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray, Geometry]:
         """One step of the swarms of ``block`` (rows, swarms) with applied inputs ``u``: dynamics (eq. 30),
         observations, reward terms and the episode statistics. Returns obs, reward, terms, collisions, geometry."""
         rows, swarms = block
         x = self.model.step(self._x[rows], u)  # every robot of the block at once
         self._x[rows] = x
         obs, geo = self._observe(x)
-        nbrs = geo["nbrs"]
-        terms, collided = reward_terms(self.model, x, u, nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist,
-                                       geo["beta_points"], geo["beta_dist"], self._target, geo["target_dist"],
-                                       self._target_dist[rows], self.scenario, self.reward_config, self._sigma_d,
-                                       self._sigma_d_beta, look=geo["look"])
-        self._target_dist[rows] = geo["target_dist"]
-        zero = _zeros(len(x))
-        reward = sum(t for t in terms.values() if t is not zero)  # switched-off terms would add exact zeros
+        terms, collided = reward_terms(self.model, x, u, geo, self._target_dist[rows], self.scenario,
+                                       self.reward_config, self._sigma_d, self._sigma_d_beta)
+        self._target_dist[rows] = geo.target_dist
+        reward = sum(terms.values())
         self._record_stats(swarms, geo)
         return obs, reward, terms, collided, geo
 
-    def _record_stats(self, swarms: np.ndarray | slice | None, geo: dict[str, Any]) -> None:
+    def _record_stats(self, swarms: np.ndarray | slice | None, geo: Geometry) -> None:
         """d_a, d_o of the new sample of ``swarms`` (None: all; the swarms of ``geo``) and the episode's running
         min_d_a (after ``transient_skip``), min_d_o and first/last step near an obstacle (t_o)."""
         sel = slice(None) if swarms is None else swarms
-        nb = len(geo["nbrs"].swarm_min)
-        d_a = geo["nbrs"].swarm_min
-        bd = geo["beta_dist"]
+        nb = len(geo.nbrs.swarm_min)
+        d_a = geo.nbrs.swarm_min
+        bd = geo.beta_dist
         if bd.shape[1]:
             bd = bd.reshape(nb, -1)
             d_o = np.where(bd <= self.scenario.r_beta, bd, np.inf).min(axis=1)
@@ -781,7 +464,7 @@ class BatchedFlockingEnv(VecEnv):
         rows = (swarms[:, None] * N + np.arange(N)).reshape(-1)
         obs, geo = self._observe(x[swarms].reshape(-1, nx))
         self._obs[rows] = obs
-        self._target_dist[rows] = geo["target_dist"]
+        self._target_dist[rows] = geo.target_dist
         self.steps[swarms] = 0
         self.saturation_count[rows] = 0
         self._returns[rows] = 0.0

@@ -275,3 +275,28 @@ def test_learned_policy_beats_zero_and_random(tmp_path):
     zero = np.mean(train_rl.baseline_returns(ZeroPolicy(), env_kwargs, 20, seed=1000))
     random = np.mean(train_rl.baseline_returns(RandomPolicy(0), env_kwargs, 20, seed=1000))
     assert learned > max(zero, random) + MARGIN, (learned, zero, random)
+
+
+def test_training_venv_batched_by_default_and_same_as_swarm_venv():
+    cfg = train_rl.TrainConfig(scenario="free_flocking", n_envs=2, n_agents=6, episode_steps=30)
+    kwargs = cfg.env_kwargs()
+    batched = train_rl.make_training_venv("auto", 2, 11, kwargs)
+    swarm = train_rl.make_training_venv("swarm", 2, 11, kwargs)
+    assert type(batched).__name__ == "BatchedFlockingEnv" and isinstance(swarm, SwarmVecEnv)
+    np.testing.assert_array_equal(batched.reset(), swarm.reset())
+    rng = np.random.default_rng(0)
+    for _ in range(35):  # past one auto-reset
+        actions = rng.uniform(-1.2, 1.2, (batched.num_envs, 2)).astype(np.float32)
+        (o1, r1, d1, _), (o2, r2, d2, _) = batched.step(actions), swarm.step(actions)
+        np.testing.assert_allclose(o1, o2, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(r1, r2, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(d1, d2)
+
+
+def test_training_venv_auto_falls_back_for_noise_and_batched_refuses_it():
+    kwargs = {"scenario": "free_flocking", "n_agents": 4, "position_noise": 0.1}
+    assert isinstance(train_rl.make_training_venv("auto", 1, 0, kwargs), SwarmVecEnv)
+    with pytest.raises(ValueError, match="noise"):
+        train_rl.make_training_venv("batched", 1, 0, kwargs)
+    with pytest.raises(ValueError, match="vec_env"):
+        train_rl.TrainConfig(vec_env="gpu")

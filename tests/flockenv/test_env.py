@@ -557,3 +557,24 @@ def test_record_video_parallel_writes_a_video(tmp_path):
     env.close()
     videos = list(tmp_path.glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
+
+
+def test_minimal_infos_same_steps_fewer_entries():
+    full = flockenv.parallel_env(scenario="obstacles", max_steps=4)
+    lean = flockenv.parallel_env(scenario="obstacles", max_steps=4, infos="minimal")
+    o1, i1 = full.reset(seed=3)
+    o2, i2 = lean.reset(seed=3)
+    assert all(info == {} for info in i2.values())
+    rng = np.random.default_rng(0)
+    while full.agents:
+        actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in full.agents}
+        o1, r1, _, _, i1 = full.step(actions)
+        o2, r2, _, _, i2 = lean.step(actions)
+        assert r1 == r2
+        for agent in full.possible_agents:
+            np.testing.assert_array_equal(o1[agent], o2[agent])
+        swarm = lean.swarm_metrics()
+        assert {k: i1["robot_0"][k] for k in swarm} == swarm
+    assert set(i2["robot_0"]) == {"episode"} and i2["robot_0"]["episode"] == i1["robot_0"]["episode"]
+    with pytest.raises(ValueError, match="infos"):
+        flockenv.parallel_env(infos="some")

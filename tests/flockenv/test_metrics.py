@@ -147,7 +147,7 @@ def test_connectivity_small_graph_path_matches_scipy(monkeypatch, n):
     chain = np.arange(n - 1)
     cases += [(chain, chain + 1), (chain[1:], chain[1:] + 1), (np.zeros(0, int), np.zeros(0, int))]
     got = [metrics.graph_is_connected(n, i, j) for i, j in cases]
-    monkeypatch.setattr(metrics, "_DENSE_MAX_NODES", 0)  # scipy's connected_components for all
+    monkeypatch.setattr(metrics, "_BFS_MAX_NODES", 0)  # scipy's connected_components for all
     assert got == [metrics.graph_is_connected(n, i, j) for i, j in cases]
     assert got[3] and not got[4] and (n > 1) == (not got[5])
 
