@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import gymnasium
@@ -473,7 +474,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             "d_o": float(np.where(bd <= sc.r_beta, bd, np.inf).min()) if bd.size else float("inf"),
             "n_edges": len(nbrs.pair_i) // 2,
             "connected": metrics.graph_is_connected(len(self._x), nbrs.pair_i, nbrs.pair_j),
-            "centroid_to_target": (float(np.linalg.norm(geo.q.mean(axis=0) - self._target))
+            "centroid_to_target": (math.dist(np.add.reduce(geo.q, axis=0) / len(geo.q), self._target)
                                    if self._target is not None else float("inf")),  # not NaN: infos stay comparable
         }
 
@@ -494,6 +495,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
                     for agent, nb, s, c in per_agent}
         term_names = list(terms)
         term_rows = zip(*(np.asarray(v, dtype=float).tolist() for v in terms.values()), strict=True)
-        return {agent: {**swarm, "neighbours": nb, "saturated": s, "saturation_count": c,
-                        "reward_terms": dict(zip(term_names, row, strict=True))}
-                for (agent, nb, s, c), row in zip(per_agent, term_rows, strict=True)}
+        term_dicts = [dict(zip(term_names, row, strict=True)) for row in term_rows]
+        return {agent: {**swarm, "neighbours": nb, "saturated": s, "saturation_count": c, "reward_terms": t}
+                for (agent, nb, s, c), t in zip(per_agent, term_dicts, strict=True)}
