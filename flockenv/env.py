@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from typing import Any
 
@@ -26,7 +27,7 @@ from flockenv.features import (
 )
 from flockenv.geometry import beta_agents, lookahead_reference, rotate_to_body, sigma_map_scalar
 from flockenv.render import SwarmRenderer
-from flockenv.rewards import RewardConfig
+from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario, initial_states, make_scenario
 
 OBS_MODES = ("flat", "local")
@@ -204,6 +205,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * nx,), dtype=np.float64)
         self._obstacles = sc.obstacle_array
         self._target = sc.target_array
+        self._target_xy = None if self._target is None else self._target.tolist()
         self._sigma_d = float(sigma_map_scalar(sc.d, sc.epsilon))
         self._sigma_d_beta = float(sigma_map_scalar(sc.d_beta, sc.epsilon))
         self._rng = np.random.default_rng()
@@ -456,45 +458,48 @@ class FlockingEnv(ParallelEnv, EzPickle):
                              axis=1).astype(np.float32)
         return {a: obs[i] for i, a in enumerate(self.agents)}
 
-    def _rewards(self, u: np.ndarray, target_dist_prev: np.ndarray
-                 ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    def _rewards(self, u: np.ndarray, target_dist_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rewards (N,), the reward terms (T, N) in ``TERM_NAMES`` order and who collided (N,) bool."""
         terms, collided = reward_terms(self.model, self._x, u, self._geo, target_dist_prev, self.scenario,
                                        self.reward_config, self._sigma_d, self._sigma_d_beta)
-        return sum(terms.values()), terms, collided > 0
+        return np.add.reduce(terms, axis=0), terms, collided > 0
 
     def _swarm_infos(self) -> dict[str, Any]:
         """The swarm metrics of the current states (every agent's info holds them)."""
         sc, geo = self.scenario, self._geo
         nbrs = geo.nbrs
         bd = geo.beta_dist
+        d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else float("inf")  # the nearest beta-agent ...
+        if self._target is not None:
+            cx, cy = (np.add.reduce(geo.q, axis=0) / len(geo.q)).tolist()
+            centroid_to_target = math.hypot(cx - self._target_xy[0], cy - self._target_xy[1])
+        else:
+            centroid_to_target = float("inf")  # not NaN: infos stay comparable
         return {
             "t": self._t,
             "J_q": metrics.irregularity_of_distances(nbrs.pair_dist, sc.d),  # eq. (31)
             "d_a": float(nbrs.swarm_min[0]),  # = metrics.min_distance(pair_dist)
-            "d_o": float(np.where(bd <= sc.r_beta, bd, np.inf).min()) if bd.size else float("inf"),
+            "d_o": d_o if d_o <= sc.r_beta else float("inf"),  # ... if it is detected (eq. 21)
             "n_edges": len(nbrs.pair_i) // 2,
             "connected": metrics.graph_is_connected(len(self._x), nbrs.pair_i, nbrs.pair_j),
-            "centroid_to_target": (math.dist(np.add.reduce(geo.q, axis=0) / len(geo.q), self._target)
-                                   if self._target is not None else float("inf")),  # not NaN: infos stay comparable
+            "centroid_to_target": centroid_to_target,
         }
 
-    def _infos(self, saturated: np.ndarray, terms: dict[str, np.ndarray] | None) -> dict[str, dict]:
+    def _infos(self, saturated: np.ndarray, terms: np.ndarray | None) -> dict[str, dict]:
         if self.info_mode == "minimal":
             return {agent: {} for agent in self.agents}
         swarm = self._swarm_infos()
         # per-agent entries built from Python lists: indexing numpy arrays element by element is slow at large N
         nbrs = self._geo.nbrs
         names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
-        ends = np.cumsum(np.bincount(nbrs.pair_i, minlength=len(self._x))).tolist()
+        ends = list(itertools.accumulate(nbrs.degree.tolist()))
         neighbours = [names[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
-        sat = np.asarray(saturated, dtype=bool).tolist()
+        sat = saturated.tolist()
         count = self._saturation_count.tolist()
         per_agent = zip(self.agents, neighbours, sat, count, strict=True)
         if terms is None:
             return {agent: {**swarm, "neighbours": nb, "saturated": s, "saturation_count": c}
                     for agent, nb, s, c in per_agent}
-        term_names = list(terms)
-        term_rows = zip(*(np.asarray(v, dtype=float).tolist() for v in terms.values()), strict=True)
-        term_dicts = [dict(zip(term_names, row, strict=True)) for row in term_rows]
+        term_dicts = [dict(zip(TERM_NAMES, row, strict=True)) for row in terms.T.tolist()]
         return {agent: {**swarm, "neighbours": nb, "saturated": s, "saturation_count": c, "reward_terms": t}
                 for (agent, nb, s, c), t in zip(per_agent, term_dicts, strict=True)}

@@ -1,4 +1,4 @@
-"""Batched flocking env: B independent swarms of N robots stepped in one numpy call.
+"""Batched flocking env: B independent swarms of N robots stepped in one call.
 
 :class:`BatchedFlockingEnv` is a Stable-Baselines3 ``VecEnv`` with one row per robot
 (``num_envs = B * N``; row ``b * N + i`` is robot ``i`` of swarm ``b``; one shared policy acts
@@ -70,9 +70,9 @@ class BatchedFlockingEnv(VecEnv):
 
     ## Description
     The swarms of :class:`~flockenv.env.FlockingEnv` (``obs_mode="flat"``), all stepped at once:
-    one call of the model's batched ``step`` (eq. 30) for the B * N robots, neighbours from dense
-    (B, N, N) distances for N <= :data:`DENSE_MAX_AGENTS` and from one kd-tree per swarm above,
-    observations and rewards from the helpers of this module. Swarm ``b`` gives the same
+    one call of the model's batched ``step`` (eq. 30) for the B * N robots, neighbours from all
+    pairs of a swarm for N <= :data:`DENSE_MAX_AGENTS` and from one kd-tree per swarm above,
+    observations and rewards from the helpers of :mod:`flockenv.features`. Swarm ``b`` gives the same
     observations, rewards and dones as a ``FlockingEnv`` started from the same state and stepped
     with the same actions.
 
@@ -119,15 +119,16 @@ class BatchedFlockingEnv(VecEnv):
     |---|---|---|
     | n_envs | 1 | number of swarms B |
     | seed | None | base seed of the first reset (swarm b gets seed + b) |
-    | neighbour_search | "auto" | "dense", "kdtree" or "auto" (dense up to 64 robots) |
+    | neighbour_search | "auto" | "dense", "kdtree" or "auto" (dense up to 128 robots) |
     | infos | "minimal" | "minimal" or "full" |
     | **env_kwargs | | :class:`~flockenv.env.FlockingEnv`'s arguments (scenario, n_agents, initial_states, |
     | | | dt, max_steps, dynamics, max_neighbours, max_obstacles, reward, transient_skip, scenario options); |
     | | | ``obs_mode`` must be "flat", ``render_mode`` None and the sensor/actuator noises 0 |
 
-    The step has no Python loop over robots or swarms on the dense path (N <= 64); the kd-tree
-    path loops over swarms (each costs O(N log N)); an auto-reset loops over the finished swarms
-    only, to draw each one's initial states from its own generator.
+    The step has no Python loop over robots or swarms on the dense path (N <= 128; the loops are
+    compiled, :mod:`flockenv.kernels`); the kd-tree path loops over swarms (each costs O(N log N));
+    an auto-reset loops over the finished swarms only, to draw each one's initial states from its own
+    generator.
     """
 
     metadata = {"render_modes": []}
@@ -259,17 +260,15 @@ class BatchedFlockingEnv(VecEnv):
         else:  # block by block (a loop over a few blocks of swarms, not over swarms): cache-sized arrays
             obs = np.empty_like(self._obs)
             reward, collided = np.empty(M), np.empty(M, dtype=np.int64)
-            terms = {name: np.empty(M) for name in TERM_NAMES}
+            terms = np.empty((len(TERM_NAMES), M))
             geos = []
             for block in self._blocks:
                 rs = block[0]
-                obs[rs], reward[rs], block_terms, collided[rs], geo = self._advance(block, u_applied[rs])
-                for name, value in block_terms.items():
-                    terms[name][rs] = value
+                obs[rs], reward[rs], terms[:, rs], collided[rs], geo = self._advance(block, u_applied[rs])
                 geos.append(geo)
             self._block_geos = geos
         self.last_rewards = reward
-        self.last_reward_terms = terms
+        self.last_reward_terms = dict(zip(TERM_NAMES, terms, strict=True))
         self._returns += reward
         self._obs = obs
         if self.reward_config.terminate_on_collision:
@@ -412,9 +411,10 @@ class BatchedFlockingEnv(VecEnv):
         return flat_observations(self.model, x, geo, sc, self.max_obstacles), geo
 
     def _advance(self, block: tuple[slice, slice], u: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray, Geometry]:
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Geometry]:
         """One step of the swarms of ``block`` (rows, swarms) with applied inputs ``u``: dynamics (eq. 30),
-        observations, reward terms and the episode statistics. Returns obs, reward, terms, collisions, geometry."""
+        observations, reward terms and the episode statistics. Returns obs, reward, the reward terms (T, rows)
+        in ``TERM_NAMES`` order, collisions, geometry."""
         rows, swarms = block
         x = self.model.step(self._x[rows], u)  # every robot of the block at once
         self._x[rows] = x
@@ -422,7 +422,7 @@ class BatchedFlockingEnv(VecEnv):
         terms, collided = reward_terms(self.model, x, u, geo, self._target_dist[rows], self.scenario,
                                        self.reward_config, self._sigma_d, self._sigma_d_beta)
         self._target_dist[rows] = geo.target_dist
-        reward = sum(terms.values())
+        reward = np.add.reduce(terms, axis=0)
         self._record_stats(swarms, geo)
         return obs, reward, terms, collided, geo
 
@@ -478,17 +478,16 @@ class BatchedFlockingEnv(VecEnv):
         for b in swarms.tolist():
             self._options[b * N] = {}
 
-    def _step_infos(self, saturated: np.ndarray, terms: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    def _step_infos(self, saturated: np.ndarray, terms: np.ndarray) -> list[dict[str, Any]]:
         """``FlockingEnv``-like per-row infos (``infos="full"``)."""
         B, N = self.n_swarms, self.n_agents
         swarm = self.swarm_metrics()
         columns = {key: np.asarray(value, dtype=float if key != "n_edges" else np.int64).tolist()
                    for key, value in swarm.items()}
         per_swarm = [{key: columns[key][b] for key in SWARM_METRICS} for b in range(B)]
-        names = list(terms)
-        term_rows = zip(*(np.asarray(v, dtype=float).tolist() for v in terms.values()), strict=True)
+        term_rows = terms.T.tolist()
         sat = saturated.tolist()
         count = self.saturation_count.tolist()
         return [{**per_swarm[r // N], "saturated": sat[r], "saturation_count": count[r],
-                 "reward_terms": dict(zip(names, row, strict=True)), "copy_index": r // N, "agent_index": r % N}
+                 "reward_terms": dict(zip(TERM_NAMES, row, strict=True)), "copy_index": r // N, "agent_index": r % N}
                 for r, row in enumerate(term_rows)]

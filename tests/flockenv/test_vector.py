@@ -108,12 +108,12 @@ def test_same_as_flocking_env_with_collision_terminations():
 # ---------------------------------------------------------------- large-N path
 
 def test_kdtree_path_agrees_with_dense_path():
-    kw = dict(scenario="obstacles", n_agents=90, initial_states="random", max_steps=50,
-              init_low=(-33.0, -33.0), init_high=(33.0, 33.0))
+    kw = dict(scenario="obstacles", n_agents=140, initial_states="random", max_steps=50,
+              init_low=(-41.0, -41.0), init_high=(41.0, 41.0))
     dense = BatchedFlockingEnv(n_envs=2, seed=1, neighbour_search="dense", **kw)
     tree = BatchedFlockingEnv(n_envs=2, seed=1, neighbour_search="kdtree", **kw)
     auto = BatchedFlockingEnv(n_envs=2, seed=1, **kw)
-    assert dense.dense and not tree.dense and not auto.dense  # 90 robots > DENSE_MAX_AGENTS
+    assert dense.dense and not tree.dense and not auto.dense  # 140 robots > DENSE_MAX_AGENTS
     np.testing.assert_array_equal(dense.reset(), tree.reset())
     rng = np.random.default_rng(2)
     for _ in range(5):
@@ -341,7 +341,7 @@ def test_benchmark_vector_and_scale_sections_run(tmp_path):
     from experiments import benchmark
 
     args = benchmark.parse_args(["vector", "--batch-sizes", "1", "3", "--robots-per-swarm", "4", "--repeats", "1",
-                                 "--min-time", "0.01", "--scale-sizes", "8", "70", "--out", str(tmp_path)])
+                                 "--min-time", "0.01", "--scale-sizes", "8", "140", "--out", str(tmp_path)])
     vector = benchmark.bench_vector(args)
     assert [r["n_envs"] for r in vector["rows"]] == [1, 3] and vector["best"]["agent_steps_per_s"] > 0
     scale = benchmark.bench_scale(args)
