@@ -338,7 +338,7 @@ def bench_vector(args: argparse.Namespace) -> dict[str, Any]:
         rate = statistics.median(rates)
         rows.append({"n_envs": b, "n_agents": n, "rows": b * n, "steps_per_s": rate, "env_steps_per_s": rate * b,
                      "agent_steps_per_s": rate * b * n, "ms_per_step": 1e3 / rate, "reset_ms": bench.reset_ms,
-                     "neighbour_search": "dense" if bench.venv.dense else "kdtree", "all_steps_per_s": rates})
+                     "neighbour_search": bench.venv.neighbour_search, "all_steps_per_s": rates})
         print(f"  B={b:5d} N={n}: {rate * b * n:12.0f} agent-steps/s", file=sys.stderr, flush=True)
         del bench
     table = format_table(rows, [("n_envs", "B", "d"), ("n_agents", "N", "d"), ("rows", "rows", "d"),
@@ -400,7 +400,7 @@ def bench_scale(args: argparse.Namespace) -> dict[str, Any]:
                      "batched_steps_per_s": b, "batched_ms_per_step": 1e3 / b,
                      "parallel_cpu_steps_per_s": statistics.median(par_cpu),
                      "batched_cpu_steps_per_s": statistics.median(bat_cpu),
-                     "batched_over_parallel": b / p, "neighbour_search": "dense" if bat.venv.dense else "kdtree",
+                     "batched_over_parallel": b / p, "neighbour_search": bat.venv.neighbour_search,
                      "parallel_all_steps_per_s": par_rates, "parallel_minimal_infos_all_steps_per_s": lean_rates,
                      "batched_all_steps_per_s": bat_rates})
         print(f"  N={n:5d}: ParallelEnv {p:9.1f} steps/s (minimal infos {lm:9.1f}), batched B=1 {b:9.1f} steps/s",

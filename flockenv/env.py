@@ -15,11 +15,11 @@ from pettingzoo import ParallelEnv
 from flockenv import metrics, scenarios
 from flockenv.dynamics import Dynamics, make_dynamics
 from flockenv.features import (
-    DENSE_MAX_AGENTS,
     NEIGHBOUR_FEATURES,
     OBSTACLE_FEATURES,
     TARGET_FEATURES,
     Geometry,
+    choose_neighbour_search,
     flat_observations,
     nearest_beta,
     reward_terms,
@@ -194,7 +194,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self._agent_set = frozenset(self.possible_agents)
-        self._dense = n <= DENSE_MAX_AGENTS  # neighbour search: dense distances for small swarms, kd-tree above
+        self._search = choose_neighbour_search(n)  # all pairs for small swarms, a grid of cells above
         self.agents: list[str] = []
         u_max = np.asarray(sc.u_max, dtype=np.float32)
         self._u_max = np.asarray(sc.u_max, dtype=float)
@@ -387,7 +387,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         """The :class:`~flockenv.features.Geometry` of the current states (graph, beta-agents, eq. 17)."""
         sc = self.scenario
         self._geo = swarm_geometry(self.model, self._x, sc.n_agents, sc.r_c, self.max_neighbours, self._obstacles,
-                                   self._target, sc.d_l, self._dense)
+                                   self._target, sc.d_l, self._search)
 
     def _sensed(self, x: np.ndarray) -> np.ndarray:
         """A noisy measurement of states (..., n): Gaussian noise on positions and on the other states."""

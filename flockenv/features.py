@@ -5,14 +5,15 @@ All functions work on M = B * N robots (B swarms of N robots stacked row by row;
 ``FlockingEnv``), with neighbours given by *global* row indices:
 
 * :func:`swarm_geometry` -- a :class:`Geometry`: the proximity graph E(q) and the K nearest
-  neighbours (Sec. 2.2; :func:`dense_neighbours` for small swarms, :func:`kdtree_neighbours`
-  for large ones), beta-agents (eqs. 21-22), the look-ahead reference (eq. 17), the heading;
+  neighbours (Sec. 2.2; :func:`dense_neighbours` for small swarms, :func:`grid_neighbours` for
+  large ones, :func:`kdtree_neighbours` as the reference), beta-agents (eqs. 21-22), the
+  look-ahead reference (eq. 17), the heading;
 * :func:`flat_observations` -- the flat egocentric observation (``FlockingEnv``'s table);
 * :func:`reward_terms` -- every term of :class:`~flockenv.rewards.RewardConfig`.
 
 Both envs call these functions, so their observations and rewards agree bit for bit. The loops
 over robots are compiled (:mod:`flockenv.kernels`): O(M K) plus the neighbour search, O(B N^2)
-dense or O(N log N) per swarm with a kd-tree (scipy).
+dense, O(M) with the grid of cells, O(N log N) per swarm with a kd-tree (scipy).
 """
 
 from __future__ import annotations
@@ -35,8 +36,11 @@ OBSTACLE_FEATURES = 4
 TARGET_FEATURES = 4
 """Target part of the flat observation: look-ahead vector (eq. 17) (2), distance / 100 [m], mask."""
 
-DENSE_MAX_AGENTS = 128
-"""``neighbour_search="auto"`` compares all pairs up to this swarm size, kd-trees above (crossover about 200)."""
+DENSE_MAX_AGENTS = 32
+"""``neighbour_search="auto"`` compares all pairs of a swarm up to this size and uses a grid of cells above."""
+GRID_MAX_CELLS_PER_ROBOT = 16
+"""The grid search falls back to kd-trees when the swarms are spread over more cells than this per robot."""
+NEIGHBOUR_SEARCHES = ("dense", "grid", "kdtree")
 PADDED_SORT_MAX_ELEMENTS = 1 << 22
 """:func:`nearest_from_pairs` sorts a padded (n, max degree) matrix up to this size, else all edges at once."""
 
@@ -82,6 +86,21 @@ def dense_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
     q = np.asarray(q, dtype=float)
     B, N, _ = q.shape
     return Neighbours(*kernels.dense_graph(q.reshape(B * N, 2), N, float(r_c), int(k)))
+
+
+def grid_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
+    """:class:`Neighbours` of swarms ``q`` (B, N, 2) from a grid of cells of side r_c (compiled, O(B N)).
+
+    The same values as :func:`dense_neighbours`, bit for bit. Swarms spread over more than
+    :data:`GRID_MAX_CELLS_PER_ROBOT` cells per robot (the grid's memory) go to :func:`kdtree_neighbours`.
+    """
+    q = np.asarray(q, dtype=float)
+    B, N, _ = q.shape
+    flat = q.reshape(B * N, 2)
+    cells = np.floor(flat.max(axis=0) / r_c) - np.floor(flat.min(axis=0) / r_c) + 1.0
+    if not B * cells[0] * cells[1] <= max(GRID_MAX_CELLS_PER_ROBOT * B * N, 1 << 16):
+        return kdtree_neighbours(q, r_c, k)
+    return Neighbours(*kernels.grid_graph(flat, N, float(r_c), int(k)))
 
 
 def kdtree_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
@@ -189,15 +208,16 @@ class Geometry:
 
 
 def swarm_geometry(model: Dynamics, x: np.ndarray, n_agents: int, r_c: float, max_neighbours: int,
-                   obstacles: np.ndarray, target: np.ndarray | None, d_l: float, dense: bool) -> Geometry:
+                   obstacles: np.ndarray, target: np.ndarray | None, d_l: float, search: str) -> Geometry:
     """The :class:`Geometry` of the robots ``x`` (B * N, n) of B whole swarms of ``n_agents`` robots.
 
-    ``dense``: neighbours from dense distances (:func:`dense_neighbours`, small N) or from a kd-tree per
-    swarm (:func:`kdtree_neighbours`); ``obstacles`` (K, 3) rows (x, y, r); ``target`` (2,) or None.
+    ``search``: the neighbour search, ``"dense"`` (:func:`dense_neighbours`), ``"grid"``
+    (:func:`grid_neighbours`) or ``"kdtree"`` (:func:`kdtree_neighbours`), all with the same result
+    (:func:`choose_neighbour_search` picks one); ``obstacles`` (K, 3) rows (x, y, r); ``target`` (2,) or None.
     """
     q = model.position(x)
     qs = q.reshape(-1, n_agents, 2)
-    nbrs = dense_neighbours(qs, r_c, max_neighbours) if dense else kdtree_neighbours(qs, r_c, max_neighbours)
+    nbrs = _SEARCHES[search](qs, r_c, max_neighbours)
     with_target = target is not None
     beta_points, beta_dist, look, target_dist = kernels.beta_and_target(  # eqs. (21)-(22), (17)
         q, obstacles, target if with_target else _NO_TARGET, with_target, float(d_l))
@@ -211,6 +231,17 @@ def swarm_geometry(model: Dynamics, x: np.ndarray, n_agents: int, r_c: float, ma
 
 
 _NO_TARGET = np.zeros(2)
+_SEARCHES = {"dense": dense_neighbours, "grid": grid_neighbours, "kdtree": kdtree_neighbours}
+
+
+def choose_neighbour_search(n_agents: int, choice: str = "auto") -> str:
+    """The neighbour search for swarms of ``n_agents``: ``choice`` itself, or for ``"auto"`` all pairs up to
+    :data:`DENSE_MAX_AGENTS` robots and the grid above (both measured the faster there, experiments/benchmark.py)."""
+    if choice == "auto":
+        return "dense" if n_agents <= DENSE_MAX_AGENTS else "grid"
+    if choice not in NEIGHBOUR_SEARCHES:
+        raise ValueError(f"neighbour_search must be 'auto' or one of {NEIGHBOUR_SEARCHES}, got {choice!r}")
+    return choice
 
 
 # ------------------------------------------------------------------ observations

@@ -21,6 +21,7 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True)
+_inline = numba.njit(cache=True, nogil=True, inline="always")  # helpers of the kernels, inlined into them
 
 
 @_jit
@@ -73,18 +74,99 @@ def dense_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
             e += 1
             if d < swarm_min[b]:
                 swarm_min[b] = d
-            if k == 0 or (count == k and not d < nb_dist[m, k - 1]):
-                continue  # an equal distance keeps the smaller index already there
-            pos = count if count < k else k - 1
-            while pos > 0 and nb_dist[m, pos - 1] > d:
-                nb_dist[m, pos] = nb_dist[m, pos - 1]
-                nb_idx[m, pos] = nb_idx[m, pos - 1]
-                pos -= 1
-            nb_dist[m, pos] = d
-            nb_idx[m, pos] = base + j
-            if count < k:
-                count += 1
+            count = _insert_nearest(nb_idx, nb_dist, m, count, k, d, base + j)
     return pair_i, pair_j, pair_dist, nb_idx, nb_dist, swarm_min, degree
+
+
+@_jit
+def grid_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
+    """:func:`dense_graph` from a uniform grid of cells of side r_c (a cell list): O(N) time and memory.
+
+    A neighbour (distance < r_c) lies in the robot's cell or one of the eight around it. The cells of all
+    swarms are numbered ``(b * nx + cx) * ny + cy`` and the robots sorted by cell (a counting sort), so
+    each robot finds its nine cells' robots directly (three runs of consecutive cells). Same outputs as
+    :func:`dense_graph`, bit for bit. Needs an array of B * nx * ny cell starts: the caller checks that
+    the swarm is not spread too thin.
+    """
+    M = q.shape[0]
+    N = n_agents
+    cx = np.empty(M, dtype=np.int64)
+    cy = np.empty(M, dtype=np.int64)
+    for m in range(M):
+        cx[m] = np.int64(np.floor(q[m, 0] / r_c))
+        cy[m] = np.int64(np.floor(q[m, 1] / r_c))
+    x0, y0 = cx.min(), cy.min()
+    nx, ny = cx.max() - x0 + 1, cy.max() - y0 + 1
+    start = np.zeros((M // N) * nx * ny + 1, dtype=np.int64)  # robots of cell c: order[start[c]:start[c + 1]]
+    for m in range(M):
+        cx[m] -= x0
+        cy[m] -= y0
+        start[((m // N) * nx + cx[m]) * ny + cy[m] + 1] += 1
+    for c in range(1, start.shape[0]):
+        start[c] += start[c - 1]
+    fill = start.copy()
+    order = np.empty(M, dtype=np.int64)
+    for m in range(M):
+        cell = ((m // N) * nx + cx[m]) * ny + cy[m]
+        order[fill[cell]] = m
+        fill[cell] += 1
+    capacity = 0  # robots in the nine cells around each robot: at least its neighbours, so room for the edges
+    for m in range(M):
+        for ox in range(max(cx[m] - 1, 0), min(cx[m] + 2, nx)):
+            cell = ((m // N) * nx + ox) * ny
+            capacity += start[cell + min(cy[m] + 2, ny)] - start[cell + max(cy[m] - 1, 0)]
+    pair_i = np.empty(capacity, dtype=np.int64)
+    pair_j = np.empty(capacity, dtype=np.int64)
+    pair_dist = np.empty(capacity)
+    degree = np.zeros(M, dtype=np.int64)
+    nb_idx = np.full((M, k), -1, dtype=np.int64)
+    nb_dist = np.full((M, k), np.inf)
+    swarm_min = np.full(M // N, np.inf)
+    e = 0
+    for m in range(M):
+        first = e
+        for ox in range(max(cx[m] - 1, 0), min(cx[m] + 2, nx)):  # the robots of the nine cells, cell by cell
+            cell = ((m // N) * nx + ox) * ny
+            for t in range(start[cell + max(cy[m] - 1, 0)], start[cell + min(cy[m] + 2, ny)]):
+                j = order[t]
+                dx = q[j, 0] - q[m, 0]
+                dy = q[j, 1] - q[m, 1]
+                d = np.sqrt(dx * dx + dy * dy)
+                if d < r_c and j != m:
+                    pair_j[e], pair_dist[e] = j, d
+                    e += 1
+        for a in range(first + 1, e):  # insertion sort of m's neighbours by index (a few dozen)
+            j, d = pair_j[a], pair_dist[a]
+            pos = a
+            while pos > first and pair_j[pos - 1] > j:
+                pair_j[pos], pair_dist[pos] = pair_j[pos - 1], pair_dist[pos - 1]
+                pos -= 1
+            pair_j[pos], pair_dist[pos] = j, d
+        degree[m] = e - first
+        b = m // N
+        count = 0
+        for a in range(first, e):
+            pair_i[a] = m
+            if pair_dist[a] < swarm_min[b]:
+                swarm_min[b] = pair_dist[a]
+            count = _insert_nearest(nb_idx, nb_dist, m, count, k, pair_dist[a], pair_j[a])
+    return pair_i[:e].copy(), pair_j[:e].copy(), pair_dist[:e].copy(), nb_idx, nb_dist, swarm_min, degree
+
+
+@_inline
+def _insert_nearest(nb_idx, nb_dist, m, count, k, d, j):
+    """Insert neighbour j at distance d into robot m's sorted list of its k nearest (``count`` so far;
+    neighbours arrive in index order, so an equal distance goes after those already there); the new count."""
+    if k == 0 or (count == k and not d < nb_dist[m, k - 1]):
+        return count
+    pos = count if count < k else k - 1
+    while pos > 0 and nb_dist[m, pos - 1] > d:
+        nb_dist[m, pos] = nb_dist[m, pos - 1]
+        nb_idx[m, pos] = nb_idx[m, pos - 1]
+        pos -= 1
+    nb_dist[m, pos] = d
+    nb_idx[m, pos] = j
+    return count + 1 if count < k else count
 
 
 @_jit

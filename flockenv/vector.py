@@ -43,8 +43,10 @@ from flockenv.features import (  # noqa: F401 - re-exported: the per-step helper
     DENSE_MAX_AGENTS,
     Geometry,
     Neighbours,
+    choose_neighbour_search,
     dense_neighbours,
     flat_observations,
+    grid_neighbours,
     kdtree_neighbours,
     nearest_beta,
     nearest_from_pairs,
@@ -71,7 +73,7 @@ class BatchedFlockingEnv(VecEnv):
     ## Description
     The swarms of :class:`~flockenv.env.FlockingEnv` (``obs_mode="flat"``), all stepped at once:
     one call of the model's batched ``step`` (eq. 30) for the B * N robots, neighbours from all
-    pairs of a swarm for N <= :data:`DENSE_MAX_AGENTS` and from one kd-tree per swarm above,
+    pairs of a swarm for N <= :data:`DENSE_MAX_AGENTS` and from a grid of cells above,
     observations and rewards from the helpers of :mod:`flockenv.features`. Swarm ``b`` gives the same
     observations, rewards and dones as a ``FlockingEnv`` started from the same state and stepped
     with the same actions.
@@ -119,14 +121,14 @@ class BatchedFlockingEnv(VecEnv):
     |---|---|---|
     | n_envs | 1 | number of swarms B |
     | seed | None | base seed of the first reset (swarm b gets seed + b) |
-    | neighbour_search | "auto" | "dense", "kdtree" or "auto" (dense up to 128 robots) |
+    | neighbour_search | "auto" | "dense", "grid", "kdtree" or "auto" (dense up to 32 robots, grid above) |
     | infos | "minimal" | "minimal" or "full" |
     | **env_kwargs | | :class:`~flockenv.env.FlockingEnv`'s arguments (scenario, n_agents, initial_states, |
     | | | dt, max_steps, dynamics, max_neighbours, max_obstacles, reward, transient_skip, scenario options); |
     | | | ``obs_mode`` must be "flat", ``render_mode`` None and the sensor/actuator noises 0 |
 
-    The step has no Python loop over robots or swarms on the dense path (N <= 128; the loops are
-    compiled, :mod:`flockenv.kernels`); the kd-tree path loops over swarms (each costs O(N log N));
+    The step has no Python loop over robots or swarms with the dense or the grid search (the loops
+    are compiled, :mod:`flockenv.kernels`); the kd-tree search loops over swarms (O(N log N) each);
     an auto-reset loops over the finished swarms only, to draw each one's initial states from its own
     generator.
     """
@@ -139,8 +141,7 @@ class BatchedFlockingEnv(VecEnv):
             raise ImportError("BatchedFlockingEnv needs stable-baselines3: pip install -e '.[rl]'")
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs}")
-        if neighbour_search not in ("auto", "dense", "kdtree"):
-            raise ValueError(f"neighbour_search must be 'auto', 'dense' or 'kdtree', got {neighbour_search!r}")
+        search = choose_neighbour_search(1, neighbour_search)  # checks the choice
         if infos not in ("minimal", "full"):
             raise ValueError(f"infos must be 'minimal' or 'full', got {infos!r}")
         obs_mode = env_kwargs.pop("obs_mode", "flat")
@@ -165,8 +166,9 @@ class BatchedFlockingEnv(VecEnv):
         self.max_obstacles = tpl.max_obstacles
         self.n_swarms = int(n_envs)
         self.n_agents = self.scenario.n_agents
-        self.neighbour_search = neighbour_search
-        self.dense = neighbour_search == "dense" or (neighbour_search == "auto" and self.n_agents <= DENSE_MAX_AGENTS)
+        self.neighbour_search = search if neighbour_search != "auto" else choose_neighbour_search(self.n_agents)
+        """The neighbour search of the step: "dense", "grid" or "kdtree" (the same neighbours)."""
+        self.dense = self.neighbour_search == "dense"
         self.info_mode = infos
         self.render_mode = None
         spec = env_kwargs.get("initial_states", "auto")
@@ -407,7 +409,7 @@ class BatchedFlockingEnv(VecEnv):
         """Observations and geometry of the robots ``x`` (b' * N, n) of some whole swarms."""
         sc = self.scenario
         geo = swarm_geometry(self.model, x, self.n_agents, sc.r_c, self.max_neighbours, self._obstacles,
-                             self._target, sc.d_l, self.dense)
+                             self._target, sc.d_l, self.neighbour_search)
         return flat_observations(self.model, x, geo, sc, self.max_obstacles), geo
 
     def _advance(self, block: tuple[slice, slice], u: np.ndarray

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from flockenv import kernels
+from flockenv import features, kernels
 from flockenv.geometry import beta_agents, lookahead_reference
 from flockenv.rewards import INPUT_WEIGHTS, TERM_NAMES, RewardConfig
 
+kdtree = features.kdtree_neighbours
 OBSTACLES = np.array([[3.0, 1.0, 2.0], [-6.0, 4.0, 1.5], [0.0, -7.0, 3.0]])
 
 
@@ -45,13 +46,26 @@ def numpy_graph(q, n, r_c, k):
             np.concatenate(nb_dist), np.array(swarm_min), np.bincount(np.concatenate(pair_i), minlength=M))
 
 
-@pytest.mark.parametrize(("n", "k"), [(1, 3), (2, 1), (8, 0), (8, 6), (20, 6), (40, 50)])
-def test_dense_graph_is_the_numpy_graph_bit_for_bit(n, k):
+@pytest.mark.parametrize("graph", [kernels.dense_graph, kernels.grid_graph])
+@pytest.mark.parametrize(("n", "k"), [(1, 3), (2, 1), (8, 0), (8, 6), (20, 6), (40, 50), (300, 6)])
+def test_neighbour_graphs_are_the_numpy_graph_bit_for_bit(graph, n, k):
     q = swarms(3, n, seed=n + k)
-    got = kernels.dense_graph(q, n, 8.4, k)
+    q[1] = q[0] + [8.4, 0.0]  # exactly r_c apart: not neighbours
+    q[2] = np.floor(q[2] / 8.4) * 8.4  # on cell corners of the grid
+    got = graph(q, n, 8.4, k)
     names = ("pair_i", "pair_j", "pair_dist", "nb_idx", "nb_dist", "swarm_min", "degree")
     for name, a, b in zip(names, got, numpy_graph(q, n, 8.4, k), strict=True):
         np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_grid_search_of_a_thinly_spread_swarm_falls_back_to_the_kd_tree(monkeypatch):
+    q = swarms(1, 50, seed=1)
+    q[0] = [1e9, -1e9]  # one robot far away: the grid would need about 1e16 cells
+    calls = []
+    monkeypatch.setattr(features, "kdtree_neighbours", lambda *a: calls.append(a) or kdtree(*a))
+    got = features.grid_neighbours(q[None], 8.4, 6)
+    assert calls
+    np.testing.assert_array_equal(got.nb_idx, kernels.dense_graph(q, 50, 8.4, 6)[3])
 
 
 def test_dense_graph_orders_equal_distances_by_index_and_leaves_out_r_c():

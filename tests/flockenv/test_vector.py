@@ -9,7 +9,13 @@ import flockenv
 from flockenv.geometry import nearest_neighbours, neighbour_pairs
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import paper_initial_states
-from flockenv.vector import BatchedFlockingEnv, dense_neighbours, kdtree_neighbours, nearest_from_pairs
+from flockenv.vector import (
+    BatchedFlockingEnv,
+    dense_neighbours,
+    grid_neighbours,
+    kdtree_neighbours,
+    nearest_from_pairs,
+)
 
 SWARM_KEYS = ("t", "J_q", "d_a", "d_o", "n_edges", "centroid_to_target")
 
@@ -85,7 +91,7 @@ EQUIVALENCE = {
 }
 
 
-@pytest.mark.parametrize("search", ["dense", "kdtree"])
+@pytest.mark.parametrize("search", ["dense", "grid", "kdtree"])
 @pytest.mark.parametrize("case", list(EQUIVALENCE))
 def test_same_obs_rewards_dones_infos_as_flocking_env(case, search):
     assert run_side_by_side(EQUIVALENCE[case], n_envs=3, steps=16, neighbour_search=search) > 0
@@ -107,31 +113,36 @@ def test_same_as_flocking_env_with_collision_terminations():
 
 # ---------------------------------------------------------------- large-N path
 
-def test_kdtree_path_agrees_with_dense_path():
-    kw = dict(scenario="obstacles", n_agents=140, initial_states="random", max_steps=50,
-              init_low=(-41.0, -41.0), init_high=(41.0, 41.0))
+def test_grid_and_kdtree_paths_agree_with_dense_path():
+    kw = dict(scenario="obstacles", n_agents=90, initial_states="random", max_steps=50,
+              init_low=(-33.0, -33.0), init_high=(33.0, 33.0))
     dense = BatchedFlockingEnv(n_envs=2, seed=1, neighbour_search="dense", **kw)
-    tree = BatchedFlockingEnv(n_envs=2, seed=1, neighbour_search="kdtree", **kw)
+    others = [BatchedFlockingEnv(n_envs=2, seed=1, neighbour_search=s, **kw) for s in ("grid", "kdtree")]
     auto = BatchedFlockingEnv(n_envs=2, seed=1, **kw)
-    assert dense.dense and not tree.dense and not auto.dense  # 140 robots > DENSE_MAX_AGENTS
-    np.testing.assert_array_equal(dense.reset(), tree.reset())
+    assert auto.neighbour_search == "grid"  # 90 robots > DENSE_MAX_AGENTS
+    assert [v.neighbour_search for v in (dense, *others)] == ["dense", "grid", "kdtree"]
+    first = dense.reset()
+    for venv in others:
+        np.testing.assert_array_equal(venv.reset(), first)
     rng = np.random.default_rng(2)
     for _ in range(5):
         actions = dense.sample_actions(rng)
-        o1, r1, d1, _ = dense.step(actions)
-        o2, r2, d2, _ = tree.step(actions)
-        np.testing.assert_allclose(o1, o2, rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(dense.last_rewards, tree.last_rewards, rtol=1e-12, atol=1e-12)
-        assert (d1 == d2).all()
+        o1, _, d1, _ = dense.step(actions)
+        for venv in others:
+            o2, _, d2, _ = venv.step(actions)
+            np.testing.assert_array_equal(o1, o2)  # the same neighbours and distances, bit for bit
+            np.testing.assert_array_equal(dense.last_rewards, venv.last_rewards)
+            assert (d1 == d2).all()
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 60, 1000])
 def test_neighbour_searches_match_geometry(n):
     rng = np.random.default_rng(n)
     q = rng.uniform(-3 * np.sqrt(n), 3 * np.sqrt(n), (2, n, 2))
-    d, t = dense_neighbours(q, 8.4, 6), kdtree_neighbours(q, 8.4, 6)
-    for field in ("pair_i", "pair_j", "pair_dist", "nb_idx", "nb_dist", "swarm_min"):
+    d, t, g = dense_neighbours(q, 8.4, 6), kdtree_neighbours(q, 8.4, 6), grid_neighbours(q, 8.4, 6)
+    for field in ("pair_i", "pair_j", "pair_dist", "nb_idx", "nb_dist", "swarm_min", "degree"):
         np.testing.assert_array_equal(getattr(d, field), getattr(t, field), err_msg=field)
+        np.testing.assert_array_equal(getattr(d, field), getattr(g, field), err_msg=field)
     for b in range(2):
         i, j = neighbour_pairs(q[b], 8.4)
         mine = (d.pair_i // n == b) if n else np.zeros(0, dtype=bool)
@@ -303,7 +314,7 @@ def test_bad_actions_and_arguments():
     with pytest.raises(ValueError, match="n_envs"):
         BatchedFlockingEnv(n_envs=0)
     with pytest.raises(ValueError, match="neighbour_search"):
-        BatchedFlockingEnv(neighbour_search="grid")
+        BatchedFlockingEnv(neighbour_search="octree")
     with pytest.raises(TypeError, match="unknown scenario option"):
         BatchedFlockingEnv(n_envs=1, no_such_option=1)
     with pytest.raises(ValueError, match="noise"):
@@ -341,11 +352,11 @@ def test_benchmark_vector_and_scale_sections_run(tmp_path):
     from experiments import benchmark
 
     args = benchmark.parse_args(["vector", "--batch-sizes", "1", "3", "--robots-per-swarm", "4", "--repeats", "1",
-                                 "--min-time", "0.01", "--scale-sizes", "8", "140", "--out", str(tmp_path)])
+                                 "--min-time", "0.01", "--scale-sizes", "8", "70", "--out", str(tmp_path)])
     vector = benchmark.bench_vector(args)
     assert [r["n_envs"] for r in vector["rows"]] == [1, 3] and vector["best"]["agent_steps_per_s"] > 0
     scale = benchmark.bench_scale(args)
-    assert [r["neighbour_search"] for r in scale["rows"]] == ["dense", "kdtree"]
+    assert [r["neighbour_search"] for r in scale["rows"]] == ["dense", "grid"]
     assert "a_last_two" in scale["fits"]["batched"] and "N log N" in scale["table"]
     assert benchmark.fit_exponent([10, 100, 1000], [1.0, 10.0, 100.0]) == pytest.approx(1.0)
 
