@@ -498,8 +498,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
         count = self._saturation_count.tolist()
         per_agent = zip(self.agents, neighbours, sat, count, strict=True)
         if terms is None:
-            return {agent: {**swarm, "neighbours": nb, "saturated": s, "saturation_count": c}
-                    for agent, nb, s, c in per_agent}
-        term_dicts = [dict(zip(TERM_NAMES, row, strict=True)) for row in terms.T.tolist()]
-        return {agent: {**swarm, "neighbours": nb, "saturated": s, "saturation_count": c, "reward_terms": t}
+            return {agent: dict(swarm, neighbours=nb, saturated=s, saturation_count=c) for agent, nb, s, c in per_agent}
+        # (dict(mapping, key=...) and zip without the strict check: the cheapest way to build N dicts; every row
+        # of terms.T has len(TERM_NAMES) entries)
+        term_dicts = [dict(zip(TERM_NAMES, row, strict=False)) for row in terms.T.tolist()]
+        return {agent: dict(swarm, neighbours=nb, saturated=s, saturation_count=c, reward_terms=t)
                 for (agent, nb, s, c), t in zip(per_agent, term_dicts, strict=True)}

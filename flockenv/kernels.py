@@ -170,6 +170,25 @@ def _insert_nearest(nb_idx, nb_dist, m, count, k, d, j):
 
 
 @_jit
+def n_components(n: int, i: np.ndarray, j: np.ndarray) -> int:
+    """Number of connected components of the graph on n nodes with edges (i, j), either direction (union-find)."""
+    parent = np.arange(n)
+    components = n
+    for e in range(i.shape[0]):
+        a, b = i[e], j[e]
+        while parent[a] != a:  # find the roots, halving the paths on the way
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            parent[max(a, b)] = min(a, b)
+            components -= 1
+    return components
+
+
+@_jit
 def beta_and_target(q: np.ndarray, obstacles: np.ndarray, target: np.ndarray, with_target: bool, d_l: float):
     """beta-agents (eqs. 21-22) of every robot on every obstacle and the look-ahead reference (eq. 17).
 

@@ -20,13 +20,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
+from flockenv import kernels
 from flockenv.geometry import beta_agents, neighbour_pairs
 
 _DENSE_MAX_AGENTS = 128  # above this, per-step kd-trees beat dense pairwise distances
-_BFS_MAX_NODES = 200  # up to this, graph_is_connected searches in Python instead of calling scipy
 
 
 def _positions(x: np.ndarray) -> np.ndarray:
@@ -92,23 +90,7 @@ def graph_is_connected(n: int, i: np.ndarray, j: np.ndarray) -> bool:
         return True
     if len(i) < n - 1:  # a connected graph has at least n - 1 edges
         return False
-    if n <= _BFS_MAX_NODES:  # small graphs: a depth-first search in Python (scipy costs ~0.2 ms a call)
-        adjacent: list[list[int]] = [[] for _ in range(n)]
-        for a, b in zip(np.asarray(i).tolist(), np.asarray(j).tolist(), strict=True):
-            adjacent[a].append(b)
-            adjacent[b].append(a)
-        seen = [False] * n
-        seen[0] = True
-        stack, reached = [0], 1
-        while stack:
-            for b in adjacent[stack.pop()]:
-                if not seen[b]:
-                    seen[b] = True
-                    reached += 1
-                    stack.append(b)
-        return reached == n
-    graph = coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
-    return bool(connected_components(graph, directed=False)[0] == 1)
+    return kernels.n_components(int(n), np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)) == 1
 
 
 # ---------------------------------------------------------------- trajectories

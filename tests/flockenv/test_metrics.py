@@ -4,8 +4,10 @@ import math
 
 import numpy as np
 import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
-from flockenv import metrics
+from flockenv import kernels, metrics
 from flockenv.geometry import neighbour_pairs
 from flockenv.scenarios import free_flocking, obstacles, paper_initial_states
 
@@ -137,8 +139,8 @@ def test_connectivity():
     assert not metrics.graph_is_connected(3, np.array([0]), np.array([1]))
 
 
-@pytest.mark.parametrize("n", [2, 5, 20, 64, 65, 200])
-def test_connectivity_small_graph_path_matches_scipy(monkeypatch, n):
+@pytest.mark.parametrize("n", [2, 5, 20, 64, 65, 200, 1000])
+def test_connectivity_matches_scipy(n):
     rng = np.random.default_rng(n)
     cases = []
     for side in (2.5, 4.0, 7.0):  # mostly connected ... mostly not
@@ -147,8 +149,10 @@ def test_connectivity_small_graph_path_matches_scipy(monkeypatch, n):
     chain = np.arange(n - 1)
     cases += [(chain, chain + 1), (chain[1:], chain[1:] + 1), (np.zeros(0, int), np.zeros(0, int))]
     got = [metrics.graph_is_connected(n, i, j) for i, j in cases]
-    monkeypatch.setattr(metrics, "_BFS_MAX_NODES", 0)  # scipy's connected_components for all
-    assert got == [metrics.graph_is_connected(n, i, j) for i, j in cases]
+    scipy = [connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)), directed=False)
+             for i, j in cases]
+    assert got == [count == 1 for count, _ in scipy]
+    assert [kernels.n_components(n, i, j) for i, j in cases] == [count for count, _ in scipy]
     assert got[3] and not got[4] and (n > 1) == (not got[5])
 
 
