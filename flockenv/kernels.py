@@ -1,12 +1,12 @@
 """Compiled loops (numba) of a step's geometry, flat observations and reward terms.
 
-A step of a small swarm is a few dozen tiny arrays; as numpy calls it costs about a microsecond
-a call whatever the array's size, which made the per-call overhead, not the arithmetic, the cost
-of a step. These kernels do the same arithmetic as plain loops over robots, compiled once
-(``cache=True``: the machine code is kept in ``__pycache__``), so that a step costs what its
-arithmetic costs. :mod:`flockenv.features` calls them for ``FlockingEnv`` and
-``BatchedFlockingEnv`` alike; the dynamics (eq. 30) stay in :mod:`flockenv.dynamics`, shared
-with the controllers.
+A step of a small swarm is a few dozen tiny arrays; as numpy calls it cost about a microsecond
+a call whatever the array's size (some 170 calls a step at N = 8), so the calls' overhead, not
+the arithmetic, was the cost of a step. These kernels do the same arithmetic as plain loops over
+robots, compiled at their first call (about 5 s once; ``cache=True`` keeps the machine code in
+``__pycache__`` for the next processes), so that a step costs what its arithmetic costs.
+:mod:`flockenv.features` calls them for ``FlockingEnv`` and ``BatchedFlockingEnv`` alike; the
+dynamics (eq. 30) stay in :mod:`flockenv.dynamics`, shared with the controllers.
 
 Every value is computed with the same operations in the same order as the numpy formulas of
 :mod:`flockenv.geometry` (bit for bit: ``tests/flockenv/test_kernels.py`` checks it), so the
