@@ -205,7 +205,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * nx,), dtype=np.float64)
         self._obstacles = sc.obstacle_array
         self._target = sc.target_array
-        self._target_xy = None if self._target is None else self._target.tolist()
         self._sigma_d = float(sigma_map_scalar(sc.d, sc.epsilon))
         self._sigma_d_beta = float(sigma_map_scalar(sc.d_beta, sc.epsilon))
         self._rng = np.random.default_rng()
@@ -472,7 +471,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
         d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else float("inf")  # the nearest beta-agent ...
         if self._target is not None:
             cx, cy = (np.add.reduce(geo.q, axis=0) / len(geo.q)).tolist()
-            centroid_to_target = math.hypot(cx - self._target_xy[0], cy - self._target_xy[1])
+            tx, ty = self._target.tolist()
+            centroid_to_target = math.hypot(cx - tx, cy - ty)
         else:
             centroid_to_target = float("inf")  # not NaN: infos stay comparable
         return {

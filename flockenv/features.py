@@ -41,6 +41,7 @@ DENSE_MAX_AGENTS = 32
 GRID_MAX_CELLS_PER_ROBOT = 16
 """The grid search falls back to kd-trees when the swarms are spread over more cells than this per robot."""
 NEIGHBOUR_SEARCHES = ("dense", "grid", "kdtree")
+_NO_TARGET = np.zeros(2)  # what the kernels get for "no target" (they ignore it)
 PADDED_SORT_MAX_ELEMENTS = 1 << 22
 """:func:`nearest_from_pairs` sorts a padded (n, max degree) matrix up to this size, else all edges at once."""
 
@@ -222,15 +223,11 @@ def swarm_geometry(model: Dynamics, x: np.ndarray, n_agents: int, r_c: float, ma
     beta_points, beta_dist, look, target_dist = kernels.beta_and_target(  # eqs. (21)-(22), (17)
         q, obstacles, target if with_target else _NO_TARGET, with_target, float(d_l))
     heading = model.heading(x)
-    cos_sin = np.empty((2, len(x)))
-    np.cos(heading, out=cos_sin[0])
-    np.sin(heading, out=cos_sin[1])
-    return Geometry(q=q, velocity=model.velocity(x), cos=cos_sin[0], sin=cos_sin[1], nbrs=nbrs,
+    return Geometry(q=q, velocity=model.velocity(x), cos=np.cos(heading), sin=np.sin(heading), nbrs=nbrs,
                     beta_points=beta_points, beta_dist=beta_dist, look=look if with_target else None,
                     target_dist=target_dist)
 
 
-_NO_TARGET = np.zeros(2)
 _SEARCHES = {"dense": dense_neighbours, "grid": grid_neighbours, "kdtree": kdtree_neighbours}
 
 

@@ -97,24 +97,25 @@ def grid_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
         cy[m] = np.int64(np.floor(q[m, 1] / r_c))
     x0, y0 = cx.min(), cy.min()
     nx, ny = cx.max() - x0 + 1, cy.max() - y0 + 1
+    cell = np.empty(M, dtype=np.int64)
     start = np.zeros((M // N) * nx * ny + 1, dtype=np.int64)  # robots of cell c: order[start[c]:start[c + 1]]
     for m in range(M):
         cx[m] -= x0
         cy[m] -= y0
-        start[((m // N) * nx + cx[m]) * ny + cy[m] + 1] += 1
+        cell[m] = ((m // N) * nx + cx[m]) * ny + cy[m]
+        start[cell[m] + 1] += 1
     for c in range(1, start.shape[0]):
         start[c] += start[c - 1]
     fill = start.copy()
     order = np.empty(M, dtype=np.int64)
     for m in range(M):
-        cell = ((m // N) * nx + cx[m]) * ny + cy[m]
-        order[fill[cell]] = m
-        fill[cell] += 1
+        order[fill[cell[m]]] = m
+        fill[cell[m]] += 1
     capacity = 0  # robots in the nine cells around each robot: at least its neighbours, so room for the edges
     for m in range(M):
         for ox in range(max(cx[m] - 1, 0), min(cx[m] + 2, nx)):
-            cell = ((m // N) * nx + ox) * ny
-            capacity += start[cell + min(cy[m] + 2, ny)] - start[cell + max(cy[m] - 1, 0)]
+            column = ((m // N) * nx + ox) * ny
+            capacity += start[column + min(cy[m] + 2, ny)] - start[column + max(cy[m] - 1, 0)]
     pair_i = np.empty(capacity, dtype=np.int64)
     pair_j = np.empty(capacity, dtype=np.int64)
     pair_dist = np.empty(capacity)
@@ -125,9 +126,9 @@ def grid_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
     e = 0
     for m in range(M):
         first = e
-        for ox in range(max(cx[m] - 1, 0), min(cx[m] + 2, nx)):  # the robots of the nine cells, cell by cell
-            cell = ((m // N) * nx + ox) * ny
-            for t in range(start[cell + max(cy[m] - 1, 0)], start[cell + min(cy[m] + 2, ny)]):
+        for ox in range(max(cx[m] - 1, 0), min(cx[m] + 2, nx)):  # the robots of the nine cells, column by column
+            column = ((m // N) * nx + ox) * ny
+            for t in range(start[column + max(cy[m] - 1, 0)], start[column + min(cy[m] + 2, ny)]):
                 j = order[t]
                 dx = q[j, 0] - q[m, 0]
                 dy = q[j, 1] - q[m, 1]

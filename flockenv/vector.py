@@ -141,7 +141,6 @@ class BatchedFlockingEnv(VecEnv):
             raise ImportError("BatchedFlockingEnv needs stable-baselines3: pip install -e '.[rl]'")
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs}")
-        search = choose_neighbour_search(1, neighbour_search)  # checks the choice
         if infos not in ("minimal", "full"):
             raise ValueError(f"infos must be 'minimal' or 'full', got {infos!r}")
         obs_mode = env_kwargs.pop("obs_mode", "flat")
@@ -166,9 +165,8 @@ class BatchedFlockingEnv(VecEnv):
         self.max_obstacles = tpl.max_obstacles
         self.n_swarms = int(n_envs)
         self.n_agents = self.scenario.n_agents
-        self.neighbour_search = search if neighbour_search != "auto" else choose_neighbour_search(self.n_agents)
+        self.neighbour_search = choose_neighbour_search(self.n_agents, neighbour_search)
         """The neighbour search of the step: "dense", "grid" or "kdtree" (the same neighbours)."""
-        self.dense = self.neighbour_search == "dense"
         self.info_mode = infos
         self.render_mode = None
         spec = env_kwargs.get("initial_states", "auto")

@@ -162,7 +162,7 @@ def test_nearest_from_pairs_without_edges():
 def test_thousand_robots_kdtree_step():
     venv = BatchedFlockingEnv(n_envs=1, seed=0, scenario="obstacles", n_agents=1000, initial_states="random",
                               init_low=(-110.0, -110.0), init_high=(110.0, 110.0))
-    assert not venv.dense
+    assert venv.neighbour_search == "grid"
     obs = venv.reset()
     obs, rewards, dones, _ = venv.step(venv.sample_actions(np.random.default_rng(0)))
     assert obs.shape == (1000, 50) and np.isfinite(obs).all() and np.isfinite(rewards).all()
