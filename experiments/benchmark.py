@@ -130,8 +130,9 @@ def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "e
     import flockenv
     from policies import NLDMPF
 
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps)
     policy = NLDMPF.from_paper("obstacles", n_sqp=n_sqp, solver=solver, startup=startup)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps,
+                                **policy.env_kwargs)
     obs, _ = env.reset(seed=0)
     policy.reset(env)
     captured = []

@@ -49,7 +49,7 @@ def run_case(name: str, p: float, delay: int, duration: float | None, safety_rad
     policy = make_policy(name, network, seed)
     options = {"duration": duration} if duration is not None else {}
     env = flockenv.parallel_env(scenario="obstacles", obs_mode=policy.obs_mode, initial_states="paper",
-                                dt=policy.dt, **options)
+                                dt=policy.dt, **policy.env_kwargs, **options)
     record = run_episode(env, policy, seed=seed, progress=progress, desc=f"{name} p={p} delay={delay}")
     d_a = metrics.min_agent_distance_series(record.states, env.scenario.r_c)
     stats = record.policy_stats

@@ -54,9 +54,9 @@ def run(n_sqp_values: list[int], duration: float, tol: float | None | str = OWN_
 
 def _run_one(solver: str, n_sqp: int, duration: float, tol: float | None | str, progress: bool,
              startup: str) -> dict:
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", initial_states="paper",
-                                duration=duration)
     policy = NLDMPF.from_paper("free_flocking", n_sqp=n_sqp, solver=solver, startup=startup)
+    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", initial_states="paper",
+                                duration=duration, **policy.env_kwargs)
     if tol != OWN_TOL:
         policy.config = replace(policy.config, sqp=replace(policy.config.sqp, tol=tol))
     sc = env.scenario

@@ -9,8 +9,11 @@ Obstacle Avoidance" (Hastedt and Werner) as a PettingZoo ParallelEnv.
 
 from __future__ import annotations
 
+from typing import Any
+
 from pettingzoo import register
-from pettingzoo.utils import parallel_to_aec, wrappers
+from pettingzoo.utils import wrappers
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from flockenv.dynamics import DoubleIntegrator, Dynamics, Unicycle, make_dynamics
 from flockenv.env import FlockingEnv
@@ -25,9 +28,20 @@ def parallel_env(**kwargs) -> FlockingEnv:
     return FlockingEnv(**kwargs)
 
 
-def raw_env(**kwargs):
+class FlockingAECEnv(parallel_to_aec_wrapper):
+    """The AEC version of :class:`FlockingEnv` (PettingZoo's conversion), which checks each action at the
+    acting agent's ``step`` (``ValueError`` naming the agent) rather than when the last agent of the cycle acts."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if not (self.terminations.get(agent, False) or self.truncations.get(agent, False)):
+            self.env.check_action(agent, action)
+        super().step(action)
+
+
+def raw_env(**kwargs) -> FlockingAECEnv:
     """The AEC version of :func:`parallel_env`, without wrappers."""
-    return parallel_to_aec(parallel_env(**kwargs))
+    return FlockingAECEnv(parallel_env(**kwargs))
 
 
 def env(**kwargs):
@@ -38,6 +52,6 @@ def env(**kwargs):
 register("parallel", "flockenv/flocking-v0", entry_point="flockenv:parallel_env")
 register("aec", "flockenv/flocking-v0", entry_point="flockenv:env")
 
-__all__ = ["FlockingEnv", "parallel_env", "raw_env", "env", "Scenario", "free_flocking", "obstacles",
+__all__ = ["FlockingAECEnv", "FlockingEnv", "parallel_env", "raw_env", "env", "Scenario", "free_flocking", "obstacles",
            "make_scenario", "SCENARIOS", "RewardConfig", "Dynamics", "Unicycle", "DoubleIntegrator",
            "make_dynamics"]

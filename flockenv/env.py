@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import difflib
 import functools
 import itertools
 import math
+import numbers
+import warnings
 from typing import Any
 
 import gymnasium
@@ -31,8 +34,24 @@ from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario, initial_states, make_scenario
 
 OBS_MODES = ("flat", "local")
-INFO_MODES = ("full", "minimal")
-__all__ = ["FlockingEnv", "INFO_MODES", "NEIGHBOUR_FEATURES", "OBSTACLE_FEATURES", "OBS_MODES", "TARGET_FEATURES"]
+INFO_MODES = ("full", "minimal", "verbose")
+DTYPES = ("float32", "float64")
+RESET_OPTIONS = ("initial_states",)
+"""The keys ``reset(options=...)`` accepts."""
+SWARM_INFO_KEYS = ("t", "J_q", "d_a", "d_o", "n_edges", "connected", "centroid_to_target")
+"""Swarm metrics in every agent's info (the same values for all agents)."""
+SUMMARY_INFO_KEYS = tuple(f"summary_{name}" for name in
+                          ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final"))
+"""The :class:`~flockenv.metrics.EpisodeSummary` of the episode so far (Table 1's metrics at the last step)."""
+AGENT_INFO_KEYS = ("n_neighbours", "saturated", "saturation_count")
+"""Per-agent entries of the info."""
+REWARD_INFO_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
+"""The reward terms of :class:`~flockenv.rewards.RewardConfig`, one key each (their sum is the reward)."""
+INFO_KEYS = SWARM_INFO_KEYS + SUMMARY_INFO_KEYS + AGENT_INFO_KEYS + REWARD_INFO_KEYS
+"""Every key of ``infos="full"``, at every step and at reset: numbers only (bool, int or float)."""
+__all__ = ["AGENT_INFO_KEYS", "DTYPES", "FlockingEnv", "INFO_KEYS", "INFO_MODES", "NEIGHBOUR_FEATURES",
+           "OBSTACLE_FEATURES", "OBS_MODES", "REWARD_INFO_KEYS", "RESET_OPTIONS", "SUMMARY_INFO_KEYS",
+           "SWARM_INFO_KEYS", "TARGET_FEATURES"]
 
 
 class FlockingEnv(ParallelEnv, EzPickle):
@@ -66,10 +85,15 @@ class FlockingEnv(ParallelEnv, EzPickle):
     Missing neighbours, beta-agents or target are zero with mask 0.
 
     ``obs_mode="local"``: a ``Dict`` with what an agent of Algorithm 1 senses, absolute
-    world-frame values (float64): ``state`` (n,), ``neighbour_ids`` (K,) agent indices
-    (-1 pads), ``neighbour_states`` (K, n), ``neighbour_mask`` (K,), ``beta_points`` (K_o, 2)
-    (eqs. 21-22), ``beta_mask`` (K_o,), ``target`` (2,) and ``target_mask`` (1,).
-    Neighbours are the K nearest with centre distance < r_c, nearest first.
+    world-frame values (float32, or float64 with ``dtype="float64"``, which the controllers'
+    reference runs use): ``state`` (n,), ``neighbour_ids`` (K,) agent indices (-1 pads),
+    ``neighbour_states`` (K, n), ``neighbour_mask`` (K,), ``beta_points`` (K_o, 2) (eqs. 21-22),
+    ``beta_mask`` (K_o,), ``target`` (2,) and ``target_mask`` (1,). Neighbours are the K nearest
+    with centre distance < r_c, nearest first. K and K_o are at least 1 (a slot with mask 0 where
+    there is nothing to sense, e.g. no obstacles or a single robot): no space has size zero.
+
+    ``state()``: the stacked states (N n,) of all robots, ``state_space`` a float32 ``Box`` (float64 with
+    ``dtype="float64"``), e.g. for a centralised critic (MAPPO).
 
     ## Rewards
     Per agent, the sum of the terms of :class:`~flockenv.rewards.RewardConfig` (lattice
@@ -83,19 +107,27 @@ class FlockingEnv(ParallelEnv, EzPickle):
     ``"auto"`` (default) is ``"paper"`` when the scenario has paper states, else ``"random"``.
 
     ## Episode End
-    * Truncation: ``max_steps`` steps (default ``round(duration / dt)``).
+    * Truncation: ``max_steps`` steps (default ``round(duration / dt)``; ``max_cycles`` is an alias).
     * Termination: only with ``RewardConfig(terminate_on_collision=True)``, at a collision.
-    At the end every agent's info holds ``episode``: the summary of
-    :func:`flockenv.metrics.episode_summary` (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final).
 
     ## Infos
-    Every step, per agent: ``neighbours`` (agent names within r_c), ``reward_terms``,
-    ``saturated``, ``saturation_count``; swarm metrics ``t``, ``J_q`` (eq. 31), ``d_a``,
-    ``d_o``, ``n_edges`` (undirected), ``connected``, ``centroid_to_target`` (inf without a target, like
-    ``d_a``/``d_o`` without a pair: NaN would make equal infos compare unequal, e.g. in PettingZoo's seed test).
-    ``infos="minimal"`` gives empty dicts instead (but ``episode`` at the end): building N dicts a step
-    is the largest cost of a large swarm's step (about 60% at N = 1000); the swarm metrics stay
-    available through :meth:`swarm_metrics`.
+    ``infos="full"`` (default): a flat dict of numbers (bool, int, float) per agent with the same keys
+    (:data:`INFO_KEYS`) at reset and at every step, so that every RL client can tensorise it:
+
+    * swarm metrics (:data:`SWARM_INFO_KEYS`): ``t``, ``J_q`` (eq. 31), ``d_a``, ``d_o``, ``n_edges``
+      (undirected), ``connected``, ``centroid_to_target``. No NaN: J_q without an edge, d_a without a pair,
+      d_o without a detected obstacle and ``centroid_to_target`` without a target are inf;
+    * the episode so far (:data:`SUMMARY_INFO_KEYS`): ``summary_d_a_final``, ``summary_min_d_a``,
+      ``summary_min_d_o``, ``summary_t_o``, ``summary_rms_input``, ``summary_J_q_final``, the fields of
+      :class:`flockenv.metrics.EpisodeSummary` kept online; at the last step, Table 1's metrics of the episode;
+    * per agent (:data:`AGENT_INFO_KEYS`): ``n_neighbours``, ``saturated``, ``saturation_count``, and each
+      reward term as ``reward_<term>`` (:data:`REWARD_INFO_KEYS`, 0 at reset).
+
+    ``infos="verbose"`` adds ``neighbours`` (the names of the agents within r_c, a list). ``infos="minimal"``
+    gives empty dicts but the ``summary_*`` keys at the last step: building N dicts a step is the largest
+    cost of a large swarm's step (about 60% at N = 1000); the swarm metrics stay available through
+    :meth:`swarm_metrics`, the summary through :meth:`episode_summary`. No key is ``"episode"``, which
+    SB3's Monitor and gymnasium's ``RecordEpisodeStatistics`` claim.
 
     ## Arguments
     | argument | default | meaning |
@@ -105,7 +137,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     | initial_states | "auto" | "paper", "random", "auto" or an (N, n) array |
     | obs_mode | "flat" | "flat" or "local" |
     | dt | scenario's (0.3 s) | sampling time T [s] |
-    | max_steps | duration / dt | truncation step |
+    | max_steps | duration / dt | truncation step (``max_cycles``: the same, PettingZoo's name) |
     | render_mode | None | "rgb_array" or "human" (a live window, drawn every step; a warning without a display) |
     | render_speed | 1.0 | real-time factor of ``render_mode="human"`` (10: ten simulated seconds per second) |
     | dynamics | "unicycle" | "unicycle" (eq. 30) or "double_integrator" |
@@ -116,7 +148,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
     | position_noise | 0.0 | std [m] of Gaussian noise on sensed positions (own and neighbours') |
     | state_noise | 0.0 | std of Gaussian noise on the other sensed states (psi [rad], v [m/s], omega [rad/s]) |
     | actuator_noise | 0.0 | std of Gaussian noise added to the commanded inputs before saturation |
-    | infos | "full" | "full" (the entries above) or "minimal" (empty dicts but the end-of-episode summary) |
+    | infos | "full" | "full", "verbose" or "minimal" (see Infos) |
+    | dtype | "float32" | float type of ``state()`` and of the local observations: "float32" or "float64" |
+    | record_trajectory | True | keep every state and input for :meth:`trajectory` (off: constant memory) |
     | **options | | Scenario fields: obstacles, target, d, r_c, r_beta, d_beta, d_l, u_max, ... |
 
     >>> import flockenv
@@ -136,13 +170,20 @@ class FlockingEnv(ParallelEnv, EzPickle):
                  max_obstacles: int | None = None, reward: RewardConfig | None = None,
                  transient_skip: float = 5.0, position_noise: float = 0.0, state_noise: float = 0.0,
                  actuator_noise: float = 0.0, infos: str = "full", render_speed: float = 1.0,
+                 dtype: str = "float32", record_trajectory: bool = True, max_cycles: int | None = None,
                  **options: Any) -> None:
         EzPickle.__init__(self, scenario=scenario, n_agents=n_agents, initial_states=initial_states,
                           obs_mode=obs_mode, dt=dt, max_steps=max_steps, render_mode=render_mode,
                           position_noise=position_noise, state_noise=state_noise, actuator_noise=actuator_noise,
                           dynamics=dynamics, max_neighbours=max_neighbours, max_obstacles=max_obstacles,
                           reward=reward, transient_skip=transient_skip, infos=infos, render_speed=render_speed,
-                          **options)
+                          dtype=dtype, record_trajectory=record_trajectory, max_cycles=max_cycles, **options)
+        if max_cycles is not None:  # PettingZoo's name for the truncation step
+            if max_steps is not None and max_steps != max_cycles:
+                raise ValueError(f"max_cycles={max_cycles!r} is an alias of max_steps={max_steps!r}; give one of them")
+            max_steps = max_cycles
+        if isinstance(n_agents, bool) or not (n_agents is None or isinstance(n_agents, numbers.Integral)):
+            raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
         overrides = dict(options)
         if n_agents is not None:
             overrides["n_agents"] = n_agents
@@ -158,19 +199,25 @@ class FlockingEnv(ParallelEnv, EzPickle):
             raise ValueError(f"render_speed must be a positive real-time factor, got {render_speed!r}")
         if infos not in INFO_MODES:
             raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
+        self.dtype = _float_dtype(dtype)
+        if not isinstance(record_trajectory, (bool, np.bool_)):
+            raise ValueError(f"record_trajectory must be True or False, got {record_trajectory!r}")
+        self.record_trajectory = bool(record_trajectory)
         self.obs_mode = obs_mode
         self.info_mode = infos
         self.render_mode = render_mode
         self.model: Dynamics = make_dynamics(dynamics, sc.dt, sc.mass, sc.inertia, sc.u_max)
         self.dt = sc.dt
-        self.max_steps = sc.max_steps if max_steps is None else int(max_steps)
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        self.max_steps = sc.max_steps if max_steps is None else _count("max_steps", max_steps, minimum=1)
+        if reward is not None and not isinstance(reward, RewardConfig):
+            raise ValueError(f"reward must be a RewardConfig, got {type(reward).__name__}")
         self.reward_config = reward if reward is not None else RewardConfig()
-        self.transient_skip = float(transient_skip)
+        self.transient_skip = _real("transient_skip", transient_skip)
+        if not np.isfinite(self.transient_skip) or self.transient_skip < 0:
+            raise ValueError(f"transient_skip must be a finite number of seconds >= 0, got {transient_skip!r}")
         for name, value in (("position_noise", position_noise), ("state_noise", state_noise),
                             ("actuator_noise", actuator_noise)):
-            if not np.isfinite(value) or value < 0:
+            if not np.isfinite(_real(name, value)) or value < 0:
                 raise ValueError(f"{name} must be a finite standard deviation >= 0, got {value}")
         self.position_noise = float(position_noise)
         self.state_noise = float(state_noise)
@@ -189,12 +236,13 @@ class FlockingEnv(ParallelEnv, EzPickle):
                 initial_states = checked  # a private copy
         self._initial_spec = initial_states
         self.n_obstacles = len(sc.obstacles)
-        default_k = 6 if obs_mode == "flat" else min(n - 1, 32)
-        default_ko = 2 if obs_mode == "flat" else self.n_obstacles
-        self.max_neighbours = default_k if max_neighbours is None else int(max_neighbours)
-        self.max_obstacles = default_ko if max_obstacles is None else int(max_obstacles)
-        if self.max_neighbours < 0 or self.max_obstacles < 0:
-            raise ValueError("max_neighbours and max_obstacles must be >= 0")
+        # local observations keep at least one (masked) slot: a zero-size Box has no encoder in most RL libraries
+        default_k = 6 if obs_mode == "flat" else max(1, min(n - 1, 32))
+        default_ko = 2 if obs_mode == "flat" else max(1, self.n_obstacles)
+        least = 0 if obs_mode == "flat" else 1
+        self.max_neighbours = default_k if max_neighbours is None else _count("max_neighbours", max_neighbours, least)
+        self.max_obstacles = default_ko if max_obstacles is None else _count("max_obstacles", max_obstacles, least)
+        self._warn_about_layout()
 
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -206,8 +254,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._u_low = -self._u_max
         self._action_space = gymnasium.spaces.Box(-u_max, u_max, dtype=np.float32)
         self._observation_space = self._make_observation_space()
+        self.observation_spaces = dict.fromkeys(self.possible_agents, self._observation_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, self._action_space)
         nx = self.model.state_dim
-        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * nx,), dtype=np.float64)
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * nx,), dtype=self.dtype)
         self._obstacles = sc.obstacle_array
         self._target = sc.target_array
         self._sigma_d = float(sigma_map_scalar(sc.d, sc.epsilon))
@@ -217,6 +267,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             if render_mode is not None else None
         self._x = np.zeros((n, nx))
         self._geo: Geometry | None = None
+        self._summary = metrics.RunningSummary(1, n, sc.dt, self.transient_skip, sc.r_beta)
 
     # ------------------------------------------------------------------ spaces
 
@@ -226,7 +277,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             size = 2 + NEIGHBOUR_FEATURES * k + OBSTACLE_FEATURES * ko + TARGET_FEATURES
             return gymnasium.spaces.Box(-np.inf, np.inf, (size,), dtype=np.float32)
         nx = self.model.state_dim
-        box = functools.partial(gymnasium.spaces.Box, -np.inf, np.inf, dtype=np.float64)
+        box = functools.partial(gymnasium.spaces.Box, -np.inf, np.inf, dtype=self.dtype)
         flags = functools.partial(gymnasium.spaces.Box, 0, 1, dtype=np.int8)
         return gymnasium.spaces.Dict({
             "state": box((nx,)),
@@ -255,7 +306,12 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+                raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
             self._rng = np.random.default_rng(seed)
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+        self._check_reset_options(options or {})
         spec = self._initial_spec
         if options and "initial_states" in options:
             spec = options["initial_states"]
@@ -268,6 +324,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._actions_log: list[np.ndarray] = []
         self._times_log = [0.0]
         self._update_geometry()
+        self._warn_inside_obstacles()
+        self._summary.reset()
+        self._summary.add_sample(slice(None), np.zeros(1, dtype=np.int64), self._geo.nbrs.swarm_min,
+                                 self._geo.beta_dist)
         if self._renderer is not None:
             self._renderer.reset()
         observations = self._observations()
@@ -290,20 +350,19 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._x = self.model.step(self._x, u_applied)  # eq. (30)
         self._steps += 1
         self._t = self._steps * self.dt
-        self._states_log.append(self._x)  # never written in place: each step makes a new array
-        self._actions_log.append(u_applied)
-        self._times_log.append(self._t)
+        if self.record_trajectory:
+            self._states_log.append(self._x)  # never written in place: each step makes a new array
+            self._actions_log.append(u_applied)
+            self._times_log.append(self._t)
         target_dist_prev = self._geo.target_dist
         self._update_geometry()
+        self._summary.add_inputs(u_applied)
+        self._summary.add_sample(slice(None), np.array([self._steps]), self._geo.nbrs.swarm_min, self._geo.beta_dist)
         reward, terms, collided = self._rewards(u_applied, target_dist_prev)
         terminated = bool(self.reward_config.terminate_on_collision and collided.any())
         truncated = self._steps >= self.max_steps and not terminated
         observations = self._observations()
-        infos = self._infos(saturated, terms)
-        if terminated or truncated:
-            summary = self.episode_summary().as_dict()
-            for agent in self.agents:
-                infos[agent]["episode"] = summary
+        infos = self._infos(saturated, terms, last=terminated or truncated)
         agents = self.agents
         rewards = dict(zip(agents, reward.tolist(), strict=True))
         terminations = dict.fromkeys(agents, terminated)
@@ -315,7 +374,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
         return observations, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        return self._x.reshape(-1).copy()
+        """The states of all robots (N n,), ``state_space``'s dtype: e.g. a centralised critic's input."""
+        return self._x.reshape(-1).astype(self.dtype)
 
     def render(self):
         if self._renderer is None:
@@ -338,22 +398,66 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The episode so far: times (T+1,), states (T+1, N, n), applied actions (T, N, m)."""
+        self._check_reset("trajectory")
+        if not self.record_trajectory:
+            raise RuntimeError("trajectory() needs record_trajectory=True; this env keeps no log "
+                               "(episode_summary() and swarm_metrics() still work)")
         actions = np.stack(self._actions_log) if self._actions_log else np.zeros((0, len(self._x), 2))
         return np.asarray(self._times_log), np.stack(self._states_log), actions
 
     def swarm_metrics(self) -> dict[str, Any]:
         """The swarm entries of the infos for the current states (t, J_q, d_a, d_o, n_edges, connected,
         centroid_to_target), whatever ``infos`` is."""
-        if self._geo is None:
-            raise RuntimeError("swarm_metrics() before reset(); call reset() first")
+        self._check_reset("swarm_metrics")
         return self._swarm_infos()
 
     def episode_summary(self) -> metrics.EpisodeSummary:
-        """Table 1's metrics of the episode so far (:func:`flockenv.metrics.episode_summary`)."""
-        t, states, actions = self.trajectory()
+        """Table 1's metrics of the episode so far, kept online (:class:`flockenv.metrics.RunningSummary`:
+        the values :func:`flockenv.metrics.episode_summary` gives for :meth:`trajectory`, with or without the log)."""
+        self._check_reset("episode_summary")
+        j_q = metrics.irregularity_of_distances(self._geo.nbrs.pair_dist, self.scenario.d)
+        return self._summary.summaries(np.zeros(1, dtype=np.int64), np.array([self._steps]), np.array([j_q]))[0]
+
+    def check_action(self, agent: str, action: Any) -> np.ndarray:
+        """``action`` of ``agent`` as a float array (m,); ``ValueError`` naming the agent if it is unknown, not
+        numeric (complex, None, strings), of the wrong shape or not finite. ``step`` checks every action so."""
+        self._check_agent(agent)
+        return _checked_action(agent, action, self.model.input_dim)
+
+    @staticmethod
+    def _check_reset_options(options: dict) -> None:
+        """A misspelt option (close to one of :data:`RESET_OPTIONS`) raises; any other unknown key warns, since
+        PettingZoo's ``parallel_api_test`` probes ``reset(options={"options": 1})``."""
+        for key in options:
+            if key in RESET_OPTIONS:
+                continue
+            close = difflib.get_close_matches(str(key), RESET_OPTIONS, n=1, cutoff=0.6)
+            if close:
+                raise ValueError(f"unknown reset option {key!r}; did you mean {close[0]!r}? "
+                                 f"valid: {list(RESET_OPTIONS)}")
+            warnings.warn(f"reset option {key!r} is unknown and ignored; valid: {list(RESET_OPTIONS)}", stacklevel=3)
+
+    def _check_reset(self, name: str) -> None:
+        if self._geo is None:
+            raise RuntimeError(f"{name}() before reset(); call reset() first")
+
+    def _warn_about_layout(self) -> None:
+        """Warn about a target inside an obstacle (the swarm can never reach it)."""
         sc = self.scenario
-        return metrics.episode_summary(t, states, actions, d=sc.d, r_c=sc.r_c, obstacles=self._obstacles,
-                                       r_beta=sc.r_beta, transient_skip=self.transient_skip)
+        if sc.target is not None and len(sc.obstacles):
+            obs = sc.obstacle_array
+            inside = np.hypot(*(obs[:, :2] - np.asarray(sc.target)).T) < obs[:, 2]
+            if inside.any():
+                warnings.warn(f"the target {sc.target} lies inside obstacle(s) {obs[inside].tolist()}: "
+                              "the swarm cannot reach it", stacklevel=3)
+
+    def _warn_inside_obstacles(self) -> None:
+        """Warn when a robot starts inside an obstacle (its beta-agent is undefined there, eq. 22)."""
+        bd = self._geo.beta_dist
+        if bd.size and (bd < 0).any():
+            # one fixed text, so that Python shows it once per place rather than at every reset of a long run
+            warnings.warn("robots start inside an obstacle (check initial_states, init_low and init_high)",
+                          stacklevel=3)
 
     # ------------------------------------------------------------------ internals
 
@@ -364,10 +468,12 @@ class FlockingEnv(ParallelEnv, EzPickle):
         n, m = self.scenario.n_agents, self.model.input_dim
         if len(actions) == n and actions.keys() == self._agent_set:  # fast path: every agent, one conversion
             try:
-                values = np.asarray(list(actions.values()), dtype=float)
+                values = np.asarray(list(actions.values()))
             except (TypeError, ValueError):
                 values = None
-            if values is not None and values.shape == (n, m) and np.isfinite(values).all():
+            if values is not None and values.dtype.kind in "fiu" and values.shape == (n, m) \
+                    and np.isfinite(values).all():
+                values = values.astype(float, copy=False)
                 if list(actions) == self.possible_agents:
                     return values
                 u = np.empty((n, m))
@@ -381,15 +487,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             raise ValueError(f"no action for agent(s) {missing[:5]}{'...' if len(missing) > 5 else ''}")
         u = np.zeros((n, m))
         for agent, action in actions.items():  # slow path: find the offending agent
-            try:
-                a = np.asarray(action, dtype=float)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"action of {agent} is not numeric: {action!r} ({err})") from None
-            if a.shape != (m,):
-                raise ValueError(f"action of {agent} must have shape ({m},), got {a.shape}")
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"action of {agent} is not finite: {a}")
-            u[self.agent_index[agent]] = a
+            u[self.agent_index[agent]] = _checked_action(agent, action, m)
         return u
 
     def _update_geometry(self) -> None:
@@ -432,14 +530,15 @@ class FlockingEnv(ParallelEnv, EzPickle):
                 beta_pts = points[rows, ob_idx]
         if self.obs_mode == "local":
             # whole-swarm arrays, handed out row by row (each step's arrays are fresh, never env internals)
+            dtype = self.dtype
             columns = {
-                "state": x.copy(),
+                "state": x.astype(dtype),
                 "neighbour_ids": nb_idx,
-                "neighbour_states": np.where(nb_mask[..., None], x_nb, 0.0),
+                "neighbour_states": np.where(nb_mask[..., None], x_nb, 0.0).astype(dtype, copy=False),
                 "neighbour_mask": nb_mask.astype(np.int8),
-                "beta_points": np.where(ob_mask[..., None], beta_pts, 0.0),
+                "beta_points": np.where(ob_mask[..., None], beta_pts, 0.0).astype(dtype, copy=False),
                 "beta_mask": ob_mask.astype(np.int8),
-                "target": np.tile(self._target if has_target else np.zeros(2), (n, 1)),
+                "target": np.tile(self._target if has_target else np.zeros(2), (n, 1)).astype(dtype, copy=False),
                 "target_mask": np.full((n, 1), has_target, dtype=np.int8),
             }
             keys = list(columns)
@@ -495,22 +594,78 @@ class FlockingEnv(ParallelEnv, EzPickle):
             "centroid_to_target": centroid_to_target,
         }
 
-    def _infos(self, saturated: np.ndarray, terms: np.ndarray | None) -> dict[str, dict]:
+    def _summary_infos(self, j_q: float) -> dict[str, float]:
+        """The ``summary_*`` entries: the episode so far (:data:`SUMMARY_INFO_KEYS`)."""
+        summary = self._summary.summaries(np.zeros(1, dtype=np.int64), np.array([self._steps]), np.array([j_q]))[0]
+        return {key: getattr(summary, key[len("summary_"):]) for key in SUMMARY_INFO_KEYS}
+
+    def _infos(self, saturated: np.ndarray, terms: np.ndarray | None, last: bool = False) -> dict[str, dict]:
         if self.info_mode == "minimal":
-            return {agent: {} for agent in self.agents}
+            if not last:
+                return {agent: {} for agent in self.agents}
+            summary = self._summary_infos(self._swarm_infos()["J_q"])
+            return {agent: dict(summary) for agent in self.agents}
         swarm = self._swarm_infos()
-        # per-agent entries built from Python lists: indexing numpy arrays element by element is slow at large N
+        swarm.update(self._summary_infos(swarm["J_q"]))
         nbrs = self._geo.nbrs
-        names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
-        ends = list(itertools.accumulate(nbrs.degree.tolist()))
-        neighbours = [names[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
-        sat = saturated.tolist()
-        count = self._saturation_count.tolist()
-        per_agent = zip(self.agents, neighbours, sat, count, strict=True)
+        n = len(self._x)
         if terms is None:
-            return {agent: dict(swarm, neighbours=nb, saturated=s, saturation_count=c) for agent, nb, s, c in per_agent}
-        # (dict(mapping, key=...) and zip without the strict check: the cheapest way to build N dicts; every row
-        # of terms.T has len(TERM_NAMES) entries)
-        term_dicts = [dict(zip(TERM_NAMES, row, strict=False)) for row in terms.T.tolist()]
-        return {agent: dict(swarm, neighbours=nb, saturated=s, saturation_count=c, reward_terms=t)
-                for (agent, nb, s, c), t in zip(per_agent, term_dicts, strict=True)}
+            terms = np.zeros((len(TERM_NAMES), n))
+        # per-agent entries from Python lists (indexing numpy arrays element by element is slow at large N)
+        columns = [nbrs.degree.tolist(), saturated.tolist(), self._saturation_count.tolist(), *terms.tolist()]
+        keys = AGENT_INFO_KEYS + REWARD_INFO_KEYS
+        infos = {}
+        for agent, row in zip(self.agents, zip(*columns, strict=True), strict=True):
+            info = swarm.copy()
+            info.update(zip(keys, row, strict=True))
+            infos[agent] = info
+        if self.info_mode == "verbose":
+            names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
+            ends = list(itertools.accumulate(nbrs.degree.tolist()))
+            for agent, a, b in zip(self.agents, [0, *ends[:-1]], ends, strict=True):
+                infos[agent]["neighbours"] = names[a:b]
+        return infos
+
+
+def _real(name: str, value: Any) -> float:
+    """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
+def _count(name: str, value: Any, minimum: int) -> int:
+    """``value`` as an int >= ``minimum``; ``ValueError`` naming ``name`` for a fraction, a bool or a string."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not float(value).is_integer():
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _float_dtype(dtype: Any) -> np.dtype:
+    """``dtype`` ("float32", "float64" or the numpy types) as a numpy dtype; ``ValueError`` otherwise."""
+    try:
+        resolved = np.dtype(dtype) if isinstance(dtype, (str, type, np.dtype)) else None
+    except TypeError:
+        resolved = None
+    if resolved is None or resolved.name not in DTYPES:
+        raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
+    return resolved
+
+
+def _checked_action(agent: str, action: Any, m: int) -> np.ndarray:
+    """One agent's action as a float array (m,); ``ValueError`` naming the agent for a non-numeric (None,
+    complex, string), wrongly shaped or non-finite action."""
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"action of {agent} is not numeric: {action!r} ({err})") from None
+    if raw.dtype.kind not in "fiu":
+        raise ValueError(f"action of {agent} must be real numbers, got {action!r} (dtype {raw.dtype})")
+    if raw.shape != (m,):
+        raise ValueError(f"action of {agent} must have shape ({m},), got {raw.shape}")
+    a = raw.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action of {agent} is not finite: {a}")
+    return a

@@ -5,7 +5,7 @@ columns are the position); each ``*_series`` function takes a trajectory (T, N, 
 The env's infos, the experiments and the tests all use these definitions:
 
 * ``J_q`` -- alpha-lattice irregularity, eq. (31): mean of (|q_ij| - d)^2 over the
-  ordered pairs with centre distance < r_c (NaN when there is no edge).
+  ordered pairs with centre distance < r_c (inf when there is no edge, like d_a).
 * ``d_a`` -- minimum centre-to-centre distance over neighbouring pairs (inf if none).
 * ``d_o`` -- minimum centre-to-boundary distance over agents and obstacles, counted
   when within r_beta (inf if none).
@@ -42,9 +42,10 @@ def edge_distances(q: np.ndarray, r_c: float) -> np.ndarray:
 
 
 def irregularity_of_distances(dist: np.ndarray, d: float) -> float:
-    """J_q of eq. (31) from the edge distances |q_ij|; NaN when there is no edge."""
+    """J_q of eq. (31) from the edge distances |q_ij|; inf when there is no edge (no lattice at all, as d_a
+    is inf without a pair: finite infos stay comparable, and NaN != NaN would break seed and equality checks)."""
     if not len(dist):
-        return float("nan")
+        return float("inf")
     e = np.asarray(dist, dtype=float) - d
     return float(np.add.reduce(e * e) / len(e))  # = np.mean((dist - d) ** 2), bit for bit, fewer calls
 
@@ -55,7 +56,7 @@ def min_distance(dist: np.ndarray) -> float:
 
 
 def lattice_irregularity(q: np.ndarray, d: float, r_c: float) -> float:
-    """J_q of eq. (31); NaN when the proximity graph has no edge."""
+    """J_q of eq. (31); inf when the proximity graph has no edge."""
     return irregularity_of_distances(edge_distances(q, r_c), d)
 
 
@@ -109,10 +110,11 @@ def _pair_distance_series(states: np.ndarray, r_c: float) -> tuple[np.ndarray, n
 
 
 def lattice_irregularity_series(states: np.ndarray, d: float, r_c: float) -> np.ndarray:
-    """J_q (eq. 31) at every sample of a trajectory (T, N, n)."""
+    """J_q (eq. 31) at every sample of a trajectory (T, N, n); NaN where there is no edge (a gap in a plot)."""
     states = np.asarray(states, dtype=float)
     if states.shape[1] > _DENSE_MAX_AGENTS:
-        return np.array([lattice_irregularity(x, d, r_c) for x in states])
+        series = np.array([lattice_irregularity(x, d, r_c) for x in states])
+        return np.where(np.isinf(series), np.nan, series)
     dist, mask = _pair_distance_series(states, r_c)
     count = mask.sum(axis=1)
     total = np.where(mask, (dist - d) ** 2, 0.0).sum(axis=1)
@@ -203,3 +205,73 @@ def episode_summary(t: np.ndarray, states: np.ndarray, actions: np.ndarray, *, d
         J_q_final=lattice_irregularity(states[-1], d, r_c),
         transient_skip=float(transient_skip),
     )
+
+
+class RunningSummary:
+    """The :class:`EpisodeSummary` of B episodes (one per swarm of N robots) kept sample by sample.
+
+    Needs no stored trajectory: d_a and d_o of each new sample (:meth:`add_sample`) update the running
+    min_d_a (samples at t >= ``transient_skip`` only, t_0 = 0), min_d_o and the first and last step with an
+    obstacle within r_beta (t_o); each step's applied inputs (:meth:`add_inputs`) update the sums of |u|^2
+    behind the RMS input. The same values as :func:`episode_summary` of the whole trajectory.
+    """
+
+    def __init__(self, n_swarms: int, n_agents: int, dt: float, transient_skip: float, r_beta: float) -> None:
+        self.n_swarms, self.n_agents = int(n_swarms), int(n_agents)
+        self.dt, self.transient_skip, self.r_beta = float(dt), float(transient_skip), float(r_beta)
+        B = self.n_swarms
+        self.d_a = np.full(B, np.inf)
+        """d_a of each swarm's last sample."""
+        self.d_o = np.full(B, np.inf)
+        """d_o of each swarm's last sample."""
+        self.min_d_a = np.full(B, np.inf)
+        self.min_d_o = np.full(B, np.inf)
+        self.first_near = np.full(B, -1, dtype=np.int64)
+        self.last_near = np.full(B, -1, dtype=np.int64)
+        self.u_sq_sum = np.zeros(B * self.n_agents)
+
+    def reset(self, swarms: np.ndarray | slice = slice(None)) -> None:
+        """Start new episodes for ``swarms`` (their first sample follows with :meth:`add_sample`)."""
+        rows = (np.asarray(swarms)[:, None] * self.n_agents + np.arange(self.n_agents)).reshape(-1) \
+            if not isinstance(swarms, slice) else swarms
+        self.u_sq_sum[rows] = 0.0
+        for arr in (self.min_d_a, self.min_d_o):
+            arr[swarms] = np.inf
+        self.first_near[swarms] = -1
+        self.last_near[swarms] = -1
+
+    def add_sample(self, swarms: np.ndarray | slice, steps: np.ndarray, d_a: np.ndarray,
+                   beta_dist: np.ndarray) -> None:
+        """The sample at step ``steps`` of ``swarms``: their d_a (one each) and the beta-agent distances
+        ``beta_dist`` (rows of the swarms' robots, one column per obstacle), which give d_o (eq. 21)."""
+        nb = len(d_a)
+        if beta_dist.shape[1]:
+            bd = beta_dist.reshape(nb, -1)
+            d_o = np.where(bd <= self.r_beta, bd, np.inf).min(axis=1)
+        else:
+            d_o = np.full(nb, np.inf)
+        self.d_a[swarms] = d_a
+        self.d_o[swarms] = d_o
+        after = steps * self.dt >= self.transient_skip  # t >= t_0 + transient_skip, t_0 = 0
+        self.min_d_a[swarms] = np.minimum(self.min_d_a[swarms], np.where(after, d_a, np.inf))
+        self.min_d_o[swarms] = np.minimum(self.min_d_o[swarms], d_o)
+        near = d_o < np.inf
+        first = self.first_near[swarms]
+        self.first_near[swarms] = np.where(near & (first < 0), steps, first)
+        self.last_near[swarms] = np.where(near, steps, self.last_near[swarms])
+
+    def add_inputs(self, u: np.ndarray) -> None:
+        """One step's applied inputs (B * N, m) of every swarm."""
+        self.u_sq_sum += (u * u).sum(axis=1)
+
+    def summaries(self, swarms: np.ndarray, steps: np.ndarray, j_q: np.ndarray) -> list[EpisodeSummary]:
+        """The summaries of ``swarms`` after ``steps`` steps each, with their current J_q (eq. 31)."""
+        N = self.n_agents
+        per_row = np.sqrt(self.u_sq_sum.reshape(self.n_swarms, N)[swarms] / np.maximum(steps, 1)[:, None])
+        rms = np.where(steps > 0, per_row.sum(axis=1), 0.0)
+        near = self.first_near[swarms] >= 0
+        t_o = np.where(near, self.last_near[swarms] * self.dt - self.first_near[swarms] * self.dt, 0.0)
+        return [EpisodeSummary(d_a_final=float(self.d_a[b]), min_d_a=float(self.min_d_a[b]),
+                               min_d_o=float(self.min_d_o[b]), t_o=float(t_o[k]), rms_input=float(rms[k]),
+                               J_q_final=float(j_q[k]), transient_skip=self.transient_skip)
+                for k, b in enumerate(np.asarray(swarms).tolist())]

@@ -17,9 +17,8 @@ supersuit 3.11 and stable-baselines3 2.9 that route (checked on this env) has th
 3. **Terminal infos overwritten.** At an auto-reset the reset infos are merged *over* the
    last step's infos (``{**info, **reset_info}``): ``t``, ``J_q``, ``d_a``, ``d_o``... of the
    terminal step are replaced by those of the next episode's first state.
-4. **``episode`` key clash.** The env puts its episode summary (Table 1 metrics) in
-   ``infos[agent]["episode"]``; SB3's logger reads that key as Monitor info and crashes with
-   ``KeyError: 'r'`` at the first log.
+4. **No Monitor info.** SB3's logger reads ``infos[i]["episode"]`` (``r``, ``l``, ``t``) as Monitor
+   info; the env leaves that key alone (its episode summary is in the ``summary_*`` keys).
 
 :class:`SwarmVecEnv` instead: seeds copy ``b`` with ``seed + b`` at the next reset
 (``seed()``, the ``seed`` argument, or an SB3 algorithm's ``seed=``; without any seed it
@@ -28,7 +27,7 @@ runs every copy's episodes independently and auto-resets a finished copy only, w
 ``infos[i]["terminal_observation"]``; marks time limits with
 ``infos[i]["TimeLimit.truncated"] = True`` (terminations stay plain dones); keeps the terminal
 step's infos (reset infos go to ``reset_infos``); forwards the env's per-agent infos
-(``J_q``, ``d_a``, ``d_o``, ``reward_terms``, ...) with ``copy_index`` (b) and ``agent_index``
+(``J_q``, ``d_a``, ``d_o``, ``reward_<term>``, ``summary_*``, ...) with ``copy_index`` (b) and ``agent_index``
 (i), and at the end of an episode sets
 ``infos[i]["episode"] = {"r": robot's return, "l": length, "t": wall time, **summary}`` (Monitor
 style, for SB3's logger) and ``infos[i]["episode_summary"]`` (the env's summary alone, which
@@ -169,9 +168,9 @@ class SwarmVecEnv(VecEnv):
             if terminated or truncated:
                 dones[rows] = True
                 returns = self._returns[rows].copy()
+                summary = env.episode_summary().as_dict()  # kept online by the env: no trajectory needed
                 for i, info in enumerate(row_infos):
-                    summary = info.pop("episode", None) or env.episode_summary().as_dict()
-                    info["episode_summary"] = summary
+                    info["episode_summary"] = dict(summary)
                     info["episode"] = {"r": float(returns[i]), "l": int(self._lengths[b]),
                                        "t": round(time.time() - self._t_start, 6), **summary}
                     info["terminal_observation"] = obs[rows.start + i].copy()

@@ -11,6 +11,7 @@ or ``"random"``, drawn as Sec. 4 says from a seeded ``numpy.random.Generator``.
 from __future__ import annotations
 
 import json
+import numbers
 from dataclasses import dataclass, fields, replace
 from functools import cache
 from importlib import resources
@@ -65,20 +66,28 @@ class Scenario:
     """Name of the shipped file of the original initial states, if any."""
 
     def __post_init__(self) -> None:
-        if int(self.n_agents) != self.n_agents or self.n_agents < 1:
-            raise ValueError(f"n_agents must be a positive integer, got {self.n_agents}")
+        if isinstance(self.n_agents, bool) or not isinstance(self.n_agents, numbers.Integral) or self.n_agents < 1:
+            raise ValueError(f"n_agents must be a positive integer, got {self.n_agents!r}")
         for name in ("duration", "d", "r_c", "r_beta", "d_l", "epsilon", "dt", "mass", "inertia"):
-            value = getattr(self, name)
+            value = _real(name, getattr(self, name))
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be positive and finite, got {value}")
-        if self.d_beta < 0:
+        if not _real("d_beta", self.d_beta) >= 0:
             raise ValueError(f"d_beta must be >= 0, got {self.d_beta}")
+        if not np.isfinite(_real("init_speed", self.init_speed)) or self.init_speed < 0:
+            raise ValueError(f"init_speed must be finite and >= 0, got {self.init_speed}")
         if self.d >= self.r_c:
             raise ValueError(f"desired distance d={self.d} must be smaller than r_c={self.r_c}")
-        obstacles = np.asarray(self.obstacles, dtype=float).reshape(-1, 3) if len(self.obstacles) else np.zeros((0, 3))
-        if not np.all(np.isfinite(obstacles)) or np.any(obstacles[:, 2] <= 0):
-            raise ValueError(f"obstacles must be finite (x, y, r) rows with r > 0, got {self.obstacles}")
-        if self.target is not None and (len(self.target) != 2 or not np.all(np.isfinite(self.target))):
+        u_max = _pair("u_max", self.u_max)
+        if not np.all(u_max > 0):
+            raise ValueError(f"u_max must be a pair of positive bounds (F_max, tau_max), got {self.u_max}")
+        low, high = _pair("init_low", self.init_low), _pair("init_high", self.init_high)
+        if not np.all(low <= high):
+            raise ValueError(f"init_low {self.init_low} must not exceed init_high {self.init_high}")
+        obstacles = _obstacle_rows(self.obstacles)
+        if np.any(obstacles[:, 2] <= 0):
+            raise ValueError(f"obstacles must be (x, y, r) rows with r > 0, got {self.obstacles}")
+        if self.target is not None and (len(self.target) != 2 or not np.all(np.isfinite(_pair("target", self.target)))):
             raise ValueError(f"target must be a finite (x, y) pair or None, got {self.target}")
 
     @property
@@ -101,13 +110,46 @@ class Scenario:
         if unknown:
             raise TypeError(f"unknown scenario option(s) {unknown}; valid: {sorted(names)}")
         if "obstacles" in overrides and overrides["obstacles"] is not None:
-            overrides["obstacles"] = tuple(tuple(float(v) for v in row) for row in
-                                           np.asarray(overrides["obstacles"], dtype=float).reshape(-1, 3))
-        if "target" in overrides and overrides["target"] is not None:
-            overrides["target"] = tuple(float(v) for v in overrides["target"])
+            rows = _obstacle_rows(overrides["obstacles"])
+            overrides["obstacles"] = tuple(tuple(float(v) for v in row) for row in rows)
+        for name in ("target", "u_max", "init_low", "init_high"):
+            if name in overrides and overrides[name] is not None:
+                overrides[name] = tuple(float(v) for v in _pair(name, overrides[name]))
         if "n_agents" in overrides and overrides["n_agents"] != self.n_agents:
             overrides.setdefault("paper_states", None)
         return replace(self, **overrides)
+
+
+def _real(name: str, value: object) -> float:
+    """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
+def _pair(name: str, value: object) -> np.ndarray:
+    """``value`` as a finite float array of shape (2,); ``ValueError`` naming ``name`` otherwise."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair of real numbers, got {value!r}") from None
+    if arr.shape != (2,) or np.asarray(value).dtype.kind not in "iuf" or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a pair of finite real numbers, got {value!r}")
+    return arr
+
+
+def _obstacle_rows(obstacles: object) -> np.ndarray:
+    """Obstacles as a finite (K, 3) float array of rows (x, y, r); ``ValueError`` for any other shape."""
+    if obstacles is None or (hasattr(obstacles, "__len__") and len(obstacles) == 0):
+        return np.zeros((0, 3))
+    try:
+        arr = np.asarray(obstacles, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"obstacles must be (K, 3) rows (x, y, r), got {obstacles!r}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3 or not np.all(np.isfinite(arr)):
+        raise ValueError(f"obstacles must be a finite (K, 3) array of rows (x, y, r), got shape {arr.shape}: "
+                         f"{obstacles!r}")
+    return arr
 
 
 def free_flocking(**overrides: object) -> Scenario:

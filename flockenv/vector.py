@@ -38,7 +38,7 @@ except ImportError:  # pragma: no cover - exercised only without the "rl" extra
 
 from flockenv import metrics
 from flockenv.dynamics import Dynamics
-from flockenv.env import FlockingEnv
+from flockenv.env import AGENT_INFO_KEYS, REWARD_INFO_KEYS, SUMMARY_INFO_KEYS, FlockingEnv
 from flockenv.features import (  # noqa: F401 - re-exported: the per-step helpers lived here before
     DENSE_MAX_AGENTS,
     Geometry,
@@ -111,9 +111,9 @@ class BatchedFlockingEnv(VecEnv):
 
     ## Infos
     ``infos="minimal"`` (default): empty dicts except at episode ends (above). ``infos="full"``:
-    every row also gets ``FlockingEnv``'s per-agent entries but ``neighbours`` and ``connected``
-    (``reward_terms``, ``saturated``, ``saturation_count``, ``t``, ``J_q``, ``d_a``, ``d_o``,
-    ``n_edges``, ``centroid_to_target``), which costs a Python loop over the rows.
+    every row also gets ``FlockingEnv``'s numeric entries but ``connected`` (``t``, ``J_q``, ``d_a``,
+    ``d_o``, ``n_edges``, ``centroid_to_target``, the ``summary_*`` keys, ``n_neighbours``, ``saturated``,
+    ``saturation_count``, ``reward_<term>``), which costs a Python loop over the rows.
     :meth:`swarm_metrics` gives those swarm metrics as (B,) arrays at any time.
 
     ## Arguments
@@ -201,13 +201,7 @@ class BatchedFlockingEnv(VecEnv):
         self._returns = np.zeros(M)
         self._target_dist = np.zeros(M)
         # online episode statistics (EpisodeSummary without a stored trajectory), per swarm / per row
-        self._min_d_a = np.full(B, np.inf)
-        self._min_d_o = np.full(B, np.inf)
-        self._first_near = np.full(B, -1, dtype=np.int64)
-        self._last_near = np.full(B, -1, dtype=np.int64)
-        self._u_sq_sum = np.zeros(M)
-        self._d_a = np.full(B, np.inf)
-        self._d_o = np.full(B, np.inf)
+        self._stats = metrics.RunningSummary(B, N, self.dt, self.transient_skip, self.scenario.r_beta)
         self._block_geos: list[Geometry] | None = None  # geometry of each block's current states
         self._t_start = time.time()
         self._started = False
@@ -253,7 +247,7 @@ class BatchedFlockingEnv(VecEnv):
         saturated = (u_applied != u).any(axis=1)
         self.saturation_count += saturated
         self.steps += 1
-        self._u_sq_sum += (u_applied * u_applied).sum(axis=1)
+        self._stats.add_inputs(u_applied)
         if len(self._blocks) == 1:
             obs, reward, terms, collided, geo = self._advance(self._blocks[0], u_applied)
             self._block_geos = [geo]
@@ -339,7 +333,7 @@ class BatchedFlockingEnv(VecEnv):
         return rng.uniform(-hi, hi, (self.num_envs, len(hi))).astype(np.float32)
 
     def swarm_metrics(self) -> dict[str, np.ndarray]:
-        """``FlockingEnv``'s swarm infos of the current states as (B,) arrays: t, J_q (eq. 31, NaN
+        """``FlockingEnv``'s swarm infos of the current states as (B,) arrays: t, J_q (eq. 31, inf
         without an edge), d_a, d_o (inf without a pair), n_edges, centroid_to_target (inf without a target)."""
         if self._block_geos is None:
             self._block_geos = [self._observe(self._x[rows])[1] for rows, _ in self._blocks]
@@ -351,33 +345,20 @@ class BatchedFlockingEnv(VecEnv):
             nb = swarms.stop - swarms.start
             count[swarms] = np.bincount(swarm, minlength=nb)
             sq[swarms] = np.bincount(swarm, (nbrs.pair_dist - self.scenario.d) ** 2, minlength=nb)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            j_q = sq / count
+        j_q = np.where(count > 0, sq / np.maximum(count, 1), np.inf)  # inf without an edge, as FlockingEnv
         if self._target is not None:
             centroid = self.model.position(self._x).reshape(B, N, 2).mean(axis=1)
             c2t = np.linalg.norm(centroid - self._target, axis=-1)
         else:
             c2t = np.full(B, np.inf)
-        return {"t": self.steps * self.dt, "J_q": j_q, "d_a": self._d_a.copy(), "d_o": self._d_o.copy(),
+        return {"t": self.steps * self.dt, "J_q": j_q, "d_a": self._stats.d_a.copy(), "d_o": self._stats.d_o.copy(),
                 "n_edges": count // 2, "centroid_to_target": c2t}
 
     def episode_summaries(self, swarms: Sequence[int] | np.ndarray | None = None) -> list[dict[str, float]]:
         """The :class:`~flockenv.metrics.EpisodeSummary` of each swarm's episode so far, as dicts."""
         swarms = np.arange(self.n_swarms) if swarms is None else np.asarray(swarms, dtype=np.int64)
-        N = self.n_agents
         j_q = self.swarm_metrics()["J_q"]
-        steps = self.steps[swarms]
-        per_row = np.sqrt(self._u_sq_sum.reshape(self.n_swarms, N)[swarms] / np.maximum(steps, 1)[:, None])
-        rms = np.where(steps > 0, per_row.sum(axis=1), 0.0)
-        near = self._first_near[swarms] >= 0
-        t_o = np.where(near, self._last_near[swarms] * self.dt - self._first_near[swarms] * self.dt, 0.0)
-        out = []
-        for k, b in enumerate(swarms.tolist()):
-            out.append(metrics.EpisodeSummary(
-                d_a_final=float(self._d_a[b]), min_d_a=float(self._min_d_a[b]), min_d_o=float(self._min_d_o[b]),
-                t_o=float(t_o[k]), rms_input=float(rms[k]), J_q_final=float(j_q[b]),
-                transient_skip=float(self.transient_skip)).as_dict())
-        return out
+        return [summary.as_dict() for summary in self._stats.summaries(swarms, self.steps[swarms], j_q[swarms])]
 
     # ------------------------------------------------------------------ internals
 
@@ -430,24 +411,7 @@ class BatchedFlockingEnv(VecEnv):
         """d_a, d_o of the new sample of ``swarms`` (None: all; the swarms of ``geo``) and the episode's running
         min_d_a (after ``transient_skip``), min_d_o and first/last step near an obstacle (t_o)."""
         sel = slice(None) if swarms is None else swarms
-        nb = len(geo.nbrs.swarm_min)
-        d_a = geo.nbrs.swarm_min
-        bd = geo.beta_dist
-        if bd.shape[1]:
-            bd = bd.reshape(nb, -1)
-            d_o = np.where(bd <= self.scenario.r_beta, bd, np.inf).min(axis=1)
-        else:
-            d_o = np.full(nb, np.inf)
-        self._d_a[sel] = d_a
-        self._d_o[sel] = d_o
-        steps = self.steps[sel]
-        after = steps * self.dt >= self.transient_skip  # t >= t_0 + transient_skip, t_0 = 0
-        self._min_d_a[sel] = np.minimum(self._min_d_a[sel], np.where(after, d_a, np.inf))
-        self._min_d_o[sel] = np.minimum(self._min_d_o[sel], d_o)
-        near = d_o < np.inf
-        first = self._first_near[sel]
-        self._first_near[sel] = np.where(near & (first < 0), steps, first)
-        self._last_near[sel] = np.where(near, steps, self._last_near[sel])
+        self._stats.add_sample(sel, self.steps[sel], geo.nbrs.swarm_min, geo.beta_dist)
 
     def _reset_swarms(self, swarms: np.ndarray) -> None:
         """Draw new initial states for ``swarms`` (sorted indices) and recompute their observations."""
@@ -468,26 +432,23 @@ class BatchedFlockingEnv(VecEnv):
         self.steps[swarms] = 0
         self.saturation_count[rows] = 0
         self._returns[rows] = 0.0
-        self._u_sq_sum[rows] = 0.0
-        self._min_d_a[swarms] = np.inf
-        self._min_d_o[swarms] = np.inf
-        self._first_near[swarms] = -1
-        self._last_near[swarms] = -1
+        self._stats.reset(swarms)
         self._record_stats(swarms, geo)
         self._block_geos = None  # recomputed by block when swarm_metrics() asks for it
         for b in swarms.tolist():
             self._options[b * N] = {}
 
     def _step_infos(self, saturated: np.ndarray, terms: np.ndarray) -> list[dict[str, Any]]:
-        """``FlockingEnv``-like per-row infos (``infos="full"``)."""
+        """``FlockingEnv``-like per-row infos (``infos="full"``: its keys but ``connected``)."""
         B, N = self.n_swarms, self.n_agents
         swarm = self.swarm_metrics()
         columns = {key: np.asarray(value, dtype=float if key != "n_edges" else np.int64).tolist()
                    for key, value in swarm.items()}
-        per_swarm = [{key: columns[key][b] for key in SWARM_METRICS} for b in range(B)]
-        term_rows = terms.T.tolist()
-        sat = saturated.tolist()
-        count = self.saturation_count.tolist()
-        return [{**per_swarm[r // N], "saturated": sat[r], "saturation_count": count[r],
-                 "reward_terms": dict(zip(TERM_NAMES, row, strict=True)), "copy_index": r // N, "agent_index": r % N}
-                for r, row in enumerate(term_rows)]
+        summaries = self.episode_summaries()
+        per_swarm = [{**{key: columns[key][b] for key in SWARM_METRICS},
+                      **{key: summaries[b][key[len("summary_"):]] for key in SUMMARY_INFO_KEYS}} for b in range(B)]
+        degree = np.concatenate([geo.nbrs.degree for geo in self._block_geos]).tolist()
+        rows = zip(degree, saturated.tolist(), self.saturation_count.tolist(), *terms.tolist(), strict=True)
+        keys = AGENT_INFO_KEYS + REWARD_INFO_KEYS
+        return [{**per_swarm[r // N], **dict(zip(keys, row, strict=True)), "copy_index": r // N, "agent_index": r % N}
+                for r, row in enumerate(rows)]

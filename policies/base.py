@@ -8,6 +8,7 @@ Algorithm 1 could sense (``obs_mode="local"``) plus what their ``Network`` deliv
 
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -45,6 +46,9 @@ class FlockingPolicy(ABC):
     """Observation mode of the env this policy reads ("local" or "flat")."""
     name: str = "policy"
     """Short name used in tables and file names."""
+    env_kwargs: dict[str, Any] = {}
+    """Env settings this policy expects beyond ``obs_mode`` (e.g. the controllers' ``dtype="float64"``), for
+    ``flockenv.parallel_env(obs_mode=policy.obs_mode, **policy.env_kwargs)``."""
 
     def __init__(self) -> None:
         self.agents: list[str] = []
@@ -64,6 +68,11 @@ class FlockingPolicy(ABC):
         if getattr(base, "obs_mode", None) != self.obs_mode:
             raise ValueError(f"{type(self).__name__} reads obs_mode={self.obs_mode!r} observations, "
                              f"but the env has obs_mode={getattr(base, 'obs_mode', None)!r}")
+        dtype = self.env_kwargs.get("dtype")
+        if dtype is not None and np.dtype(dtype) != getattr(base, "dtype", np.dtype(dtype)):
+            warnings.warn(f"{type(self).__name__} expects dtype={dtype!r} observations, the env gives "
+                          f"{getattr(base, 'dtype', None)}: its inputs are rounded, and results differ from the "
+                          f"reference runs (make the env with dtype={dtype!r})", stacklevel=2)
         self.agents = list(base.possible_agents)
         self.index = {a: i for i, a in enumerate(self.agents)}
         self.model = base.model

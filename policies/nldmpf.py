@@ -9,7 +9,7 @@ still its own (:mod:`policies.sqp`, :mod:`policies.qp`).
 
 >>> import flockenv
 >>> from policies import NLDMPF
->>> env = flockenv.parallel_env(scenario="obstacles", obs_mode="local")
+>>> env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64")
 >>> policy = NLDMPF.from_paper("obstacles")
 >>> observations, infos = env.reset(seed=0)
 >>> policy.reset(env)
@@ -115,6 +115,7 @@ class NLDMPF(FlockingPolicy):
     """The NLDMPF controller of Algorithm 1 for every agent of a swarm."""
 
     obs_mode = "local"
+    env_kwargs = {"dtype": "float64"}  # the reference runs' precision
     name = "nldmpf"
 
     def __init__(self, config: NLDMPFConfig | None = None, network: Network | None = None, seed: int = 0) -> None:

@@ -285,7 +285,8 @@ class OlfatiSaber(FlockingPolicy):
     """Olfati-Saber's Algorithm 3 on feedback-linearised handle points (paper Sec. 4.2).
 
     >>> import flockenv
-    >>> env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper")
+    >>> env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper",
+    ...                             dtype="float64")
     >>> policy = OlfatiSaber.from_paper()
     >>> observations, _ = env.reset()
     >>> policy.reset(env)
@@ -293,6 +294,7 @@ class OlfatiSaber(FlockingPolicy):
     """
 
     obs_mode = "local"
+    env_kwargs = {"dtype": "float64"}  # the reference runs' precision
     name = "olfati-saber"
 
     def __init__(self, config: OlfatiSaberConfig | None = None, network: Network | None = None,

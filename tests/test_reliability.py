@@ -106,7 +106,7 @@ def test_soak_nldmpf_10000_steps_on_random_swarms():
     while steps < 10_000:
         n = int(rng.integers(2, 7))
         kwargs = random_scenario(rng, n, int(rng.integers(0, 5)), bool(rng.integers(2)))
-        env = flockenv.parallel_env(obs_mode="local", max_steps=250, **kwargs)
+        env = flockenv.parallel_env(obs_mode="local", dtype="float64", max_steps=250, **kwargs)
         policy = NLDMPF.from_paper("obstacles")
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
         policy.reset(env)
@@ -129,7 +129,8 @@ ROLLOUT = textwrap.dedent("""
     from policies import NLDMPF
     from policies.network import BernoulliLossNetwork
     h = hashlib.sha256()
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="random", max_steps=15,
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                initial_states="random", max_steps=15,
                                 actuator_noise=0.05, position_noise=0.05)
     policy = NLDMPF.from_paper("obstacles", network=BernoulliLossNetwork(0.2), seed=3)
     obs, _ = env.reset(seed=11)
@@ -140,7 +141,8 @@ ROLLOUT = textwrap.dedent("""
     h.update(states.tobytes()); h.update(actions.tobytes())
     try:
         from policies.olfati_saber import OlfatiSaber
-        env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="random",
+        env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                    dt=0.02, initial_states="random",
                                     max_steps=200)
         policy = OlfatiSaber.from_paper()
         obs, _ = env.reset(seed=12)

@@ -15,6 +15,7 @@ from stable_baselines3.common.vec_env import VecCheckNan, VecMonitor, VecNormali
 
 import flockenv  # noqa: E402
 from experiments import compare, train_rl  # noqa: E402
+from flockenv.env import REWARD_INFO_KEYS, SUMMARY_INFO_KEYS  # noqa: E402
 from flockenv.rewards import RewardConfig  # noqa: E402
 from flockenv.sb3_vec import SwarmVecEnv  # noqa: E402
 from policies.learned import RandomPolicy, SB3Policy, ZeroPolicy  # noqa: E402
@@ -60,7 +61,7 @@ def test_rows_spaces_and_vec_env_api():
         env = flockenv.parallel_env(**SMALL)
         SwarmVecEnv([lambda: env, lambda: env])
     with pytest.raises(ValueError, match="obs_mode='flat'"):
-        SwarmVecEnv(n_envs=1, **SMALL, obs_mode="local")
+        SwarmVecEnv(n_envs=1, **SMALL, obs_mode="local", dtype="float64")
 
 
 def test_forwards_env_infos_and_rewards():
@@ -68,9 +69,9 @@ def test_forwards_env_infos_and_rewards():
     venv.reset()
     _, rewards, _, infos = venv.step(np.full((8, 2), 0.3, dtype=np.float32))
     for row, info in enumerate(infos):
-        for key in ("J_q", "d_a", "d_o", "reward_terms", "neighbours", "t", "saturated"):
+        for key in ("J_q", "d_a", "d_o", "reward_lattice", "n_neighbours", "t", "saturated", "summary_min_d_a"):
             assert key in info
-        assert np.isclose(sum(info["reward_terms"].values()), rewards[row], atol=1e-4)
+        assert np.isclose(sum(info[key] for key in REWARD_INFO_KEYS), rewards[row], atol=1e-4)
         assert info["t"] == pytest.approx(0.3)
 
 
@@ -118,13 +119,15 @@ def test_time_limit_truncation_and_terminal_observation():
     assert all(info["TimeLimit.truncated"] is True for info in infos)
     terminal = np.stack([info["terminal_observation"] for info in infos[:4]])
     assert np.array_equal(terminal, np.stack(list(ref_obs.values())))
+    summary = reference.episode_summary().as_dict()
+    assert {key[len("summary_"):]: ref_infos["robot_0"][key] for key in SUMMARY_INFO_KEYS} == {
+        k: v for k, v in summary.items() if k != "transient_skip"}
     # the returned observation is the first of the next episode (the copy's RNG stream continues)
     next_obs, _ = reference.reset()
     assert np.array_equal(obs[:4], np.stack(list(next_obs.values())))
     assert not np.array_equal(obs[:4], terminal)
     # the terminal step's infos are kept (not replaced by the reset's), plus Monitor-style episode info
     assert infos[0]["t"] == pytest.approx(0.9) and infos[0]["J_q"] == ref_infos["robot_0"]["J_q"]
-    summary = ref_infos["robot_0"]["episode"]
     for row, info in enumerate(infos[:4]):
         assert info["episode"]["l"] == 3 and info["episode"]["r"] == pytest.approx(total[row])
         assert info["episode_summary"] == summary

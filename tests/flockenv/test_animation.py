@@ -10,7 +10,8 @@ from flockenv.animation import Trajectory, check_compatible, frame_times, write_
 
 
 def _run(steps: int = 20, **kwargs) -> Trajectory:
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps,
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                initial_states="paper", max_steps=steps,
                                 **kwargs)
     env.reset(seed=0)
     while env.agents:
@@ -45,7 +46,8 @@ def test_gif_side_by_side_and_npz_round_trip(tmp_path):
     from experiments.rollout import run_episode
     from policies.olfati_saber import OlfatiSaber
 
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper",
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states="paper",
                                 max_steps=300)
     record = run_episode(env, OlfatiSaber.from_paper(), seed=0, progress=False)
     save_trajectory(tmp_path / "trajectory_olfati-saber.npz", record, env)
@@ -97,7 +99,8 @@ def test_animate_cli_and_compare_animate(tmp_path):
 
 
 def test_human_render_mode_warns_without_a_display():
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", render_mode="human", max_steps=2)
+    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dtype="float64",
+                                render_mode="human", max_steps=2)
     with pytest.warns(RuntimeWarning, match="display"):
         env.reset(seed=0)  # human mode draws at reset and every step
     env.step({a: np.zeros(2) for a in env.agents})  # warned once; no error

@@ -13,6 +13,7 @@ from pettingzoo.utils import parallel_to_aec
 import flockenv
 from flockenv import metrics
 from flockenv.dynamics import DoubleIntegrator, Unicycle
+from flockenv.env import REWARD_INFO_KEYS, SUMMARY_INFO_KEYS
 from flockenv.rewards import RewardConfig
 
 # one table for every PettingZoo check: both scenarios x both observation modes
@@ -85,7 +86,7 @@ def test_aec_env_runs_to_truncation():
         env.step(None if terminated or truncated else env.action_space(agent).sample())
         steps += 1
     assert steps == 2 * 10 + 10  # two parallel steps, then one dead step per agent
-    assert info["episode"]["J_q_final"] >= 0.0
+    assert info["summary_J_q_final"] >= 0.0
 
 
 # ---------------------------------------------------------------- bad input
@@ -214,11 +215,11 @@ def test_truncation_at_max_steps_with_episode_summary():
         assert set(rewards) == set(env.possible_agents)
         assert not any(terms.values())
         assert all(truncs.values()) == (k == 3) and any(truncs.values()) == (k == 3)
-        assert ("episode" in infos["robot_0"]) == (k == 3)
+        assert "episode" not in infos["robot_0"]  # SB3's Monitor and gymnasium's RecordEpisodeStatistics own it
     assert env.agents == []
-    summary = infos["robot_5"]["episode"]
-    assert {"d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final"} <= set(summary)
-    assert summary == env.episode_summary().as_dict()
+    summary = {key[len("summary_"):]: infos["robot_5"][key] for key in SUMMARY_INFO_KEYS}
+    assert {"d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final"} == set(summary)
+    assert summary == {k: v for k, v in env.episode_summary().as_dict().items() if k != "transient_skip"}
     t, states, actions = env.trajectory()
     np.testing.assert_allclose(t, [0.0, 0.3, 0.6, 0.9])
     assert states.shape == (4, 20, 5) and actions.shape == (3, 20, 2)
@@ -243,9 +244,9 @@ def test_terminate_on_collision_is_termination_not_truncation():
     _, rewards, terms, truncs, infos = env.step(zero_actions(env))
     assert all(terms.values()) and not any(truncs.values())
     assert env.agents == []
-    assert "episode" in infos["robot_9"]
-    assert infos["robot_0"]["reward_terms"]["collision"] == -10.0
-    assert infos["robot_9"]["reward_terms"]["collision"] == 0.0
+    assert infos["robot_9"]["summary_d_a_final"] == 0.5
+    assert infos["robot_0"]["reward_collision"] == -10.0
+    assert infos["robot_9"]["reward_collision"] == 0.0
     # without the flag the same collision is only penalised
     env = flockenv.parallel_env(scenario="free_flocking", initial_states=x0, max_steps=50)
     env.reset()
@@ -349,8 +350,8 @@ def brute_neighbours(q, a, r_c=8.4):
 
 @pytest.mark.parametrize("max_neighbours", [None, 3])
 def test_local_neighbours_are_true_neighbours_sorted_by_distance(max_neighbours):
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", max_neighbours=max_neighbours,
-                                initial_states="random")
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", max_neighbours=max_neighbours,
+                                initial_states="random", infos="verbose")
     obs, _ = env.reset(seed=4)
     obs, _, _, _, infos = env.step(random_actions(env, np.random.default_rng(0)))
     x = env.states
@@ -378,7 +379,7 @@ def test_local_beta_agents_are_detected_obstacles():
     x0[:, 0] = 7.0 * np.arange(20)
     x0[:, 1] = 40.0
     x0[3, :2] = (35.0, 43.0)  # 43 - 35 - 6 = 2 from the boundary of obstacle 0 (radius 6)
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states=x0)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", initial_states=x0)
     obs, _ = env.reset()
     o = obs["robot_3"]
     assert o["beta_mask"].shape == (6,)
@@ -445,9 +446,13 @@ def test_double_integrator_dynamics_option():
 
 def test_state_matches_state_space(env):
     s = env.state()
-    assert s.shape == env.state_space.shape == (100,) and s.dtype == env.state_space.dtype
+    assert s.shape == env.state_space.shape == (100,) and s.dtype == env.state_space.dtype == np.float32
     assert env.state_space.contains(s)
-    np.testing.assert_array_equal(s.reshape(20, 5), env.states)
+    np.testing.assert_array_equal(s.reshape(20, 5), env.states.astype(np.float32))
+    wide = flockenv.parallel_env(scenario="obstacles", max_steps=5, dtype="float64")
+    wide.reset(seed=0)
+    assert wide.state().dtype == wide.state_space.dtype == np.float64
+    np.testing.assert_array_equal(wide.state().reshape(20, 5), wide.states)
     s[0] = 1e6  # a copy
     assert env.state()[0] != 1e6
 
@@ -475,8 +480,10 @@ def test_infos_swarm_metrics(env):
     assert info["connected"] == metrics.is_connected(q, 8.4)
     assert info["centroid_to_target"] == pytest.approx(math.dist(q.mean(axis=0), (85, 85)))
     assert info["t"] == pytest.approx(0.3)
-    assert set(info["reward_terms"]) == {"lattice", "isolation", "goal", "progress", "alignment", "obstacle",
-                                         "effort", "collision"}
+    assert {k for k in info if k.startswith("reward_")} == {
+        "reward_lattice", "reward_isolation", "reward_goal", "reward_progress", "reward_alignment", "reward_obstacle",
+        "reward_effort", "reward_collision"}
+    assert info["n_neighbours"] == np.sum((np.linalg.norm(q - q[0], axis=-1) < 8.4) & (np.arange(20) != 0))
     free = flockenv.parallel_env(scenario="free_flocking")
     _, infos = free.reset()
     assert infos["robot_0"]["centroid_to_target"] == math.inf  # no target
@@ -487,7 +494,7 @@ def test_rewards_are_the_sum_of_terms(env):
     _, rewards, _, _, infos = env.step(random_actions(env, np.random.default_rng(0)))
     for a, r in rewards.items():
         assert isinstance(r, float)
-        assert r == pytest.approx(sum(infos[a]["reward_terms"].values()), rel=1e-12, abs=1e-12)
+        assert r == pytest.approx(sum(infos[a][k] for k in REWARD_INFO_KEYS), rel=1e-12, abs=1e-12)
 
 
 def test_thousand_robots_random_states():
@@ -502,14 +509,15 @@ def test_thousand_robots_random_states():
             obs, rewards, _, truncs, infos = env.step(random_actions(env, rng))
         assert all(truncs.values()) and len(rewards) == 1000
         assert env.observation_space("robot_999").contains(obs["robot_999"])
-        assert np.isfinite(infos["robot_0"]["episode"]["J_q_final"])
+        assert np.isfinite(infos["robot_0"]["summary_J_q_final"])
 
 
 def test_sensor_noise_perturbs_observations_not_the_plant():
     import flockenv
 
-    clean = flockenv.parallel_env(scenario="obstacles", obs_mode="local", max_steps=5)
-    noisy = flockenv.parallel_env(scenario="obstacles", obs_mode="local", max_steps=5, position_noise=0.5,
+    clean = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", max_steps=5)
+    noisy = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                  max_steps=5, position_noise=0.5,
                                   state_noise=0.1)
     o_clean, _ = clean.reset(seed=3)
     o_noisy, _ = noisy.reset(seed=3)
@@ -576,6 +584,7 @@ def test_minimal_infos_same_steps_fewer_entries():
             np.testing.assert_array_equal(o1[agent], o2[agent])
         swarm = lean.swarm_metrics()
         assert {k: i1["robot_0"][k] for k in swarm} == swarm
-    assert set(i2["robot_0"]) == {"episode"} and i2["robot_0"]["episode"] == i1["robot_0"]["episode"]
+    assert set(i2["robot_0"]) == set(SUMMARY_INFO_KEYS)
+    assert i2["robot_0"] == {k: i1["robot_0"][k] for k in SUMMARY_INFO_KEYS}
     with pytest.raises(ValueError, match="infos"):
         flockenv.parallel_env(infos="some")

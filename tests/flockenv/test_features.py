@@ -116,7 +116,7 @@ def test_reward_terms_match_their_formulas():
     q, eps = x[:, :2], sc.epsilon
     sigma = lambda r: (np.sqrt(1 + eps**2 * r**2) - 1) / eps  # noqa: E731 - eq. (8)
     for a, agent in enumerate(env.possible_agents):
-        terms = infos[agent]["reward_terms"]
+        terms = {name[len("reward_"):]: value for name, value in infos[agent].items() if name.startswith("reward_")}
         dist = np.linalg.norm(q - q[a], axis=1)
         nbrs = [b for b in range(12) if b != a and dist[b] < sc.r_c]
         lattice = -np.mean([(sigma(dist[b]) - sigma(sc.d)) ** 2 for b in nbrs]) if nbrs else 0.0

@@ -27,7 +27,8 @@ def test_lattice_irregularity_by_hand():
     # a perfect alpha-lattice (equilateral triangle, side d)
     tri = 7.0 * np.array([[0.0, 0.0], [1.0, 0.0], [0.5, math.sqrt(3) / 2]])
     assert metrics.lattice_irregularity(tri, d=7.0, r_c=8.4) == pytest.approx(0.0, abs=1e-24)
-    assert math.isnan(metrics.lattice_irregularity(np.array([[0.0, 0.0], [9.0, 0.0]]), d=7.0, r_c=8.4))
+    # no edge: no lattice at all, inf (as d_a without a pair), never NaN (NaN != NaN breaks equality checks)
+    assert metrics.lattice_irregularity(np.array([[0.0, 0.0], [9.0, 0.0]]), d=7.0, r_c=8.4) == math.inf
 
 
 def test_min_agent_distance_by_hand():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import flockenv
+from flockenv.env import REWARD_INFO_KEYS, SUMMARY_INFO_KEYS
 from flockenv.geometry import nearest_neighbours, neighbour_pairs
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import paper_initial_states
@@ -29,6 +30,9 @@ def assert_same_value(a, b, what):
         assert math.isnan(a), what
     else:
         assert a == pytest.approx(b, rel=1e-9, abs=1e-12), what
+
+
+END_KEYS = {"episode", "episode_summary", "terminal_observation", "TimeLimit.truncated"}  # Monitor-style, at ends
 
 
 def run_side_by_side(kw, n_envs, steps, seed=5, neighbour_search="auto", action_scale=1.5, block_rows=4096):
@@ -61,15 +65,19 @@ def run_side_by_side(kw, n_envs, steps, seed=5, neighbour_search="auto", action_
                 mine, ref = infos[b * n + k], inf[agent]
                 for key in SWARM_KEYS:
                     assert_same_value(mine[key], ref[key], key)
-                for name, value in ref["reward_terms"].items():
-                    assert mine["reward_terms"][name] == pytest.approx(value, rel=1e-9, abs=1e-12), name
+                assert set(mine) - END_KEYS == set(ref) - {"connected"} | {"copy_index", "agent_index"}
+                for name in REWARD_INFO_KEYS:
+                    assert mine[name] == pytest.approx(ref[name], rel=1e-9, abs=1e-12), name
+                for name in SUMMARY_INFO_KEYS:
+                    assert_same_value(mine[name], ref[name], name)
                 assert mine["saturated"] == ref["saturated"]
                 assert mine["saturation_count"] == ref["saturation_count"]
+                assert mine["n_neighbours"] == ref["n_neighbours"]
             if done:
                 n_done += 1
                 first = infos[b * n]
                 assert first["TimeLimit.truncated"] == (any(trunc.values()) and not any(term.values()))
-                for key, value in inf[env.possible_agents[0]]["episode"].items():
+                for key, value in env.episode_summary().as_dict().items():
                     assert_same_value(first["episode_summary"][key], value, key)
                 ref_obs, _ = env.reset()  # the FlockingEnv continues its generator, as the swarm does
                 np.testing.assert_allclose(obs[rows], stacked(ref_obs, env), rtol=1e-6, atol=1e-6)
@@ -310,7 +318,7 @@ def test_bad_actions_and_arguments():
     venv.step(big)
     assert venv.saturation_count.tolist() == [1, 0, 0, 0, 0, 0]
     with pytest.raises(ValueError, match="obs_mode"):
-        BatchedFlockingEnv(obs_mode="local")
+        BatchedFlockingEnv(obs_mode="local", dtype="float64")
     with pytest.raises(ValueError, match="n_envs"):
         BatchedFlockingEnv(n_envs=0)
     with pytest.raises(ValueError, match="neighbour_search"):

@@ -80,7 +80,7 @@ def test_fixed_and_random_delay():
 
 
 def test_nldmpf_under_loss_and_delay_keeps_flocking():
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", max_steps=20)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", max_steps=20)
     for network in (BernoulliLossNetwork(0.3), LossyDelayedNetwork(0.3, 1), BernoulliLossNetwork(1.0)):
         policy = NLDMPF.from_paper("obstacles", network=network)
         obs, _ = env.reset(seed=0)
@@ -88,12 +88,12 @@ def test_nldmpf_under_loss_and_delay_keeps_flocking():
         while env.agents:
             obs, _, _, _, infos = env.step(policy.act(obs))
         assert policy.stats()["qp_failures"] == 0
-        assert infos["robot_0"]["episode"]["min_d_a"] > 2.0
+        assert infos["robot_0"]["summary_min_d_a"] > 2.0
         assert network.lost > 0
 
 
 def test_stale_plans_are_shifted_by_their_age():
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", max_steps=5)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", max_steps=5)
     policy = NLDMPF.from_paper("obstacles", network=DelayedNetwork(1))
     obs, _ = env.reset(seed=0)
     policy.reset(env)
@@ -107,7 +107,7 @@ def test_stale_plans_are_shifted_by_their_age():
 def test_olfati_saber_over_a_network_loses_neighbour_states():
     from policies import OlfatiSaber
 
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, max_steps=3)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", dt=0.02, max_steps=3)
     obs, _ = env.reset(seed=0)
     ideal, measured = OlfatiSaber.from_paper(network=IdealNetwork()), OlfatiSaber.from_paper()
     lossy = OlfatiSaber.from_paper(network=BernoulliLossNetwork(1.0))

@@ -168,13 +168,14 @@ def test_policy_errors():
     env = flockenv.parallel_env(scenario="free_flocking", obs_mode="flat")
     with pytest.raises(ValueError, match="obs_mode"):
         NLDMPF.from_paper("free_flocking").reset(env)
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dt=0.1)
+    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dtype="float64", dt=0.1)
     with pytest.raises(ValueError, match="dt"):
         NLDMPF.from_paper("free_flocking").reset(env)
     with pytest.raises(RuntimeError, match="reset"):
         NLDMPF().act({})
     with pytest.raises(ValueError, match="align_weight"):
-        env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dynamics="double_integrator")
+        env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dtype="float64",
+                                    dynamics="double_integrator")
         NLDMPF().reset(env)
 
 
@@ -190,7 +191,7 @@ def run(env, policy, steps):
 
 
 def test_short_free_flocking_reduces_irregularity():
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local")
+    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dtype="float64")
     obs, infos = env.reset(seed=0)
     j0 = infos["robot_0"]["J_q"]
     policy = NLDMPF.from_paper("free_flocking", n_sqp=3)
@@ -203,13 +204,13 @@ def test_short_free_flocking_reduces_irregularity():
 
 def test_single_agent_without_neighbours_or_obstacles_goes_to_target():
     env = flockenv.parallel_env(scenario="obstacles", n_agents=1, obstacles=(), target=(5.0, 0.0),
-                                initial_states=np.array([[0.0, 0.0, 0.0, 0.0, 0.0]]), obs_mode="local")
+                                initial_states=np.array([[0.0, 0.0, 0.0, 0.0, 0.0]]), obs_mode="local", dtype="float64")
     infos = run(env, NLDMPF.from_paper("obstacles"), 100)
     assert infos["robot_0"]["centroid_to_target"] < 0.5
 
 
 def test_qp_failure_falls_back_and_is_counted(monkeypatch):
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local")
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64")
     policy = NLDMPF.from_paper("obstacles")
     obs, _ = env.reset(seed=0)
     policy.reset(env)
@@ -229,7 +230,7 @@ def test_qp_failure_falls_back_and_is_counted(monkeypatch):
 
 
 def test_full_steps_option_runs():
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local")
+    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dtype="float64")
     policy = NLDMPF(replace(NLDMPFConfig.from_paper("free_flocking"), sqp=SQPSettings(n_sqp=2, line_search=False)))
     infos = run(env, policy, 5)
     assert np.isfinite(infos["robot_0"]["J_q"])
@@ -449,7 +450,7 @@ def test_settings_and_solver_are_validated():
 @pytest.mark.parametrize("solver", ["exact", "original"])
 def test_original_startup_gives_no_neighbours_and_zero_input_at_k0(solver):
     """Free flocking has no target, so without neighbours the first NLP's optimum is U = 0 (the stored runs)."""
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", initial_states="paper")
+    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", dtype="float64", initial_states="paper")
     obs, _ = env.reset()
     policy = NLDMPF.from_paper("free_flocking", n_sqp=3, solver=solver)
     policy.reset(env)
@@ -469,7 +470,7 @@ def test_original_startup_works_with_every_network(network):
     from policies.network import BernoulliLossNetwork, DelayedNetwork, IdealNetwork
 
     net = {"ideal": IdealNetwork(), "lossy": BernoulliLossNetwork(0.3), "delayed": DelayedNetwork(1)}[network]
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper")
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64", initial_states="paper")
     obs, _ = env.reset()
     policy = NLDMPF.from_paper("obstacles", n_sqp=2, network=net)
     policy.reset(env)

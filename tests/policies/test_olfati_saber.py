@@ -152,7 +152,8 @@ def test_linearisation_gives_the_desired_handle_acceleration(seed):
 
 
 def test_linearising_input_is_batched_and_clipped_to_the_box():
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper")
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states="paper")
     env.reset()
     policy = OlfatiSaber.from_paper()
     policy.reset(env)
@@ -222,7 +223,8 @@ def test_vectorised_act_matches_a_per_agent_loop():
     # robots among the obstacles around (35, 35) and (30, 60) so that beta-agents are active
     q = np.column_stack([rng.uniform(22, 48, n), rng.uniform(28, 62, n)])
     x0 = np.column_stack([q, rng.uniform(-np.pi, np.pi, n), rng.uniform(-1, 1, n), rng.uniform(-0.5, 0.5, n)])
-    env = flockenv.parallel_env(scenario="obstacles", n_agents=n, obs_mode="local", dt=0.02, initial_states=x0)
+    env = flockenv.parallel_env(scenario="obstacles", n_agents=n, obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states=x0)
     observations, _ = env.reset()
     policy = OlfatiSaber.from_paper(startup="algorithm")  # neighbours at this first step
     policy.reset(env)
@@ -238,7 +240,8 @@ def test_vectorised_act_matches_a_per_agent_loop():
 def test_tangent_beta_geometry_is_close_to_the_circle_far_from_small_obstacles():
     n = 1
     x0 = np.array([[35.0, 44.0, 0.3, 0.5, 0.0]])  # 3 m above the boundary of obstacle (35, 35, 6)
-    env = flockenv.parallel_env(scenario="obstacles", n_agents=n, obs_mode="local", dt=0.02, initial_states=x0)
+    env = flockenv.parallel_env(scenario="obstacles", n_agents=n, obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states=x0)
     observations, _ = env.reset()
     terms = {}
     for geometry in ("circle", "tangent"):
@@ -273,7 +276,7 @@ def test_double_integrator_perturbed_lattice_converges_to_an_alpha_lattice():
     for seed in range(2):
         rng = np.random.default_rng(seed)
         x0 = np.column_stack([hexagon + rng.uniform(-0.5, 0.5, (7, 2)), rng.uniform(-0.2, 0.2, (7, 2))])
-        env = flockenv.parallel_env(scenario="free_flocking", n_agents=7, obs_mode="local", dt=0.02,
+        env = flockenv.parallel_env(scenario="free_flocking", n_agents=7, obs_mode="local", dtype="float64", dt=0.02,
                                     dynamics="double_integrator", initial_states=x0, max_steps=1500)
         t, X, U = _run(env, OlfatiSaber.from_paper())
         J_q = metrics.lattice_irregularity_series(X, 7.0, 8.4)
@@ -289,7 +292,7 @@ def test_double_integrator_random_box_forms_alpha_lattices():
     # swarm splits, but every remaining edge converges to |q_ij| = d. Measured (seed 0): J_q = 1e-18
     # at 60 s and < 1e-9 at 40 s; with these gains even the perturbed lattice above fragments once the
     # perturbation is >= 1.5 m.
-    env = flockenv.parallel_env(scenario="free_flocking", n_agents=7, obs_mode="local", dt=0.02,
+    env = flockenv.parallel_env(scenario="free_flocking", n_agents=7, obs_mode="local", dtype="float64", dt=0.02,
                                 dynamics="double_integrator", initial_states="random", max_steps=2000,
                                 init_low=(0.0, 0.0), init_high=(12.0, 12.0), init_speed=0.0)
     t, X, U = _run(env, OlfatiSaber.from_paper(), seed=0)
@@ -300,7 +303,8 @@ def test_double_integrator_random_box_forms_alpha_lattices():
 
 
 def test_short_obstacle_run_is_finite_and_in_the_box():
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper",
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states="paper",
                                 max_steps=1000)  # 20 s
     t, X, U = _run(env, OlfatiSaber.from_paper())
     assert X.shape == (1001, 20, 5) and np.all(np.isfinite(X)) and np.all(np.isfinite(U))
@@ -328,7 +332,8 @@ def test_original_startup_has_no_neighbours_at_k0(network):
     from policies.network import DelayedNetwork, IdealNetwork
 
     make_net = {None: lambda: None, "ideal": IdealNetwork, "delayed": lambda: DelayedNetwork(1)}[network]
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper")
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states="paper")
     obs, _ = env.reset()
     original = OlfatiSaber.from_paper(network=make_net())
     assert original.config.startup == "original"
@@ -357,7 +362,8 @@ def test_table1_non_predictive_row():
     3.876 / 168.58 s: the closed loop is sensitive after ~60 s (1e-5 m perturbations spread t_o over
     128-192 s), so the first control step decides the later rows.
     """
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dt=0.02, initial_states="paper")
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
+                                dt=0.02, initial_states="paper")
     t, X, U = _run(env, OlfatiSaber.from_paper())
     s = env.episode_summary()
     assert t[-1] == pytest.approx(300.0)
