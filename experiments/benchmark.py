@@ -470,13 +470,26 @@ def other_versions() -> dict[str, Any]:
     return out
 
 
+def mpe2_simple_spread():
+    """MPE2's newest simple_spread module (mpe2 1.1 ships ``simple_spread_v3``, 1.2 ``simple_spread_v4``)."""
+    import importlib
+    import pkgutil
+
+    import mpe2
+
+    versions = sorted((int(m.name.rsplit("_v", 1)[1]), m.name) for m in pkgutil.iter_modules(mpe2.__path__)
+                      if m.name.startswith("simple_spread_v"))
+    if not versions:
+        raise ImportError(f"mpe2 {getattr(mpe2, '__version__', '?')} has no simple_spread module")
+    return importlib.import_module(f"mpe2.{versions[-1][1]}")
+
+
 def mpe2_rate(n_agents: int, min_time: float, seed: int = 0) -> float:
     """ParallelEnv steps/s of MPE2's simple_spread with N agents (default discrete actions, random)."""
     key = ("mpe2", n_agents)
     if key not in _CACHE:
-        from mpe2 import simple_spread_v3
-
-        env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=10**7)
+        simple_spread = mpe2_simple_spread()
+        env = simple_spread.parallel_env(N=n_agents, max_cycles=10**7)
         env.reset(seed=seed)
         for agent in env.possible_agents:
             env.action_space(agent).seed(seed)

@@ -326,8 +326,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._update_geometry()
         self._warn_inside_obstacles()
         self._summary.reset()
-        self._summary.add_sample(slice(None), np.zeros(1, dtype=np.int64), self._geo.nbrs.swarm_min,
-                                 self._geo.beta_dist)
+        self._add_sample()
         if self._renderer is not None:
             self._renderer.reset()
         observations = self._observations()
@@ -357,7 +356,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         target_dist_prev = self._geo.target_dist
         self._update_geometry()
         self._summary.add_inputs(u_applied)
-        self._summary.add_sample(slice(None), np.array([self._steps]), self._geo.nbrs.swarm_min, self._geo.beta_dist)
+        self._add_sample()
         reward, terms, collided = self._rewards(u_applied, target_dist_prev)
         terminated = bool(self.reward_config.terminate_on_collision and collided.any())
         truncated = self._steps >= self.max_steps and not terminated
@@ -416,7 +415,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
         the values :func:`flockenv.metrics.episode_summary` gives for :meth:`trajectory`, with or without the log)."""
         self._check_reset("episode_summary")
         j_q = metrics.irregularity_of_distances(self._geo.nbrs.pair_dist, self.scenario.d)
-        return self._summary.summaries(np.zeros(1, dtype=np.int64), np.array([self._steps]), np.array([j_q]))[0]
+        values = self._summary.summary_one(self._steps, j_q)
+        return metrics.EpisodeSummary(*values, transient_skip=self.transient_skip)
 
     def check_action(self, agent: str, action: Any) -> np.ndarray:
         """``action`` of ``agent`` as a float array (m,); ``ValueError`` naming the agent if it is unknown, not
@@ -436,6 +436,14 @@ class FlockingEnv(ParallelEnv, EzPickle):
                 raise ValueError(f"unknown reset option {key!r}; did you mean {close[0]!r}? "
                                  f"valid: {list(RESET_OPTIONS)}")
             warnings.warn(f"reset option {key!r} is unknown and ignored; valid: {list(RESET_OPTIONS)}", stacklevel=3)
+
+    def _add_sample(self) -> None:
+        """d_a and d_o of the current states (eq. 21: the nearest beta-agent, if within r_beta) into the
+        running episode summary."""
+        bd = self._geo.beta_dist
+        d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else math.inf
+        self._summary.add_one(self._steps, float(self._geo.nbrs.swarm_min[0]),
+                              d_o if d_o <= self.scenario.r_beta else math.inf)
 
     def _check_reset(self, name: str) -> None:
         if self._geo is None:
@@ -576,8 +584,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
         """The swarm metrics of the current states (every agent's info holds them)."""
         sc, geo = self.scenario, self._geo
         nbrs = geo.nbrs
-        bd = geo.beta_dist
-        d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else float("inf")  # the nearest beta-agent ...
         if self._target is not None:
             cx, cy = (np.add.reduce(geo.q, axis=0) / len(geo.q)).tolist()
             tx, ty = self._target.tolist()
@@ -588,7 +594,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             "t": self._t,
             "J_q": metrics.irregularity_of_distances(nbrs.pair_dist, sc.d),  # eq. (31)
             "d_a": float(nbrs.swarm_min[0]),  # = metrics.min_distance(pair_dist)
-            "d_o": d_o if d_o <= sc.r_beta else float("inf"),  # ... if it is detected (eq. 21)
+            "d_o": float(self._summary.d_o[0]),  # the nearest beta-agent if it is detected (eq. 21)
             "n_edges": len(nbrs.pair_i) // 2,
             "connected": metrics.graph_is_connected(len(self._x), nbrs.pair_i, nbrs.pair_j),
             "centroid_to_target": centroid_to_target,
@@ -596,8 +602,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     def _summary_infos(self, j_q: float) -> dict[str, float]:
         """The ``summary_*`` entries: the episode so far (:data:`SUMMARY_INFO_KEYS`)."""
-        summary = self._summary.summaries(np.zeros(1, dtype=np.int64), np.array([self._steps]), np.array([j_q]))[0]
-        return {key: getattr(summary, key[len("summary_"):]) for key in SUMMARY_INFO_KEYS}
+        return dict(zip(SUMMARY_INFO_KEYS, self._summary.summary_one(self._steps, j_q), strict=True))
 
     def _infos(self, saturated: np.ndarray, terms: np.ndarray | None, last: bool = False) -> dict[str, dict]:
         if self.info_mode == "minimal":

@@ -17,6 +17,7 @@ The env's infos, the experiments and the tests all use these definitions:
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -259,6 +260,28 @@ class RunningSummary:
         first = self.first_near[swarms]
         self.first_near[swarms] = np.where(near & (first < 0), steps, first)
         self.last_near[swarms] = np.where(near, steps, self.last_near[swarms])
+
+    def add_one(self, step: int, d_a: float, d_o: float) -> None:
+        """:meth:`add_sample` for a single swarm (``n_swarms == 1``) from its d_a and d_o (eq. 21): the same
+        updates with Python scalars, a few microseconds less per step of a small swarm."""
+        self.d_a[0] = d_a
+        self.d_o[0] = d_o
+        if step * self.dt >= self.transient_skip and d_a < self.min_d_a[0]:
+            self.min_d_a[0] = d_a
+        if d_o < self.min_d_o[0]:
+            self.min_d_o[0] = d_o
+        if d_o < math.inf:
+            if self.first_near[0] < 0:
+                self.first_near[0] = step
+            self.last_near[0] = step
+
+    def summary_one(self, step: int, j_q: float) -> tuple[float, float, float, float, float, float]:
+        """For a single swarm after ``step`` steps: (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final),
+        the values of :meth:`summaries` as floats."""
+        rms = float(np.add.reduce(np.sqrt(self.u_sq_sum / step))) if step > 0 else 0.0
+        first = int(self.first_near[0])
+        t_o = int(self.last_near[0]) * self.dt - first * self.dt if first >= 0 else 0.0
+        return float(self.d_a[0]), float(self.min_d_a[0]), float(self.min_d_o[0]), t_o, rms, float(j_q)
 
     def add_inputs(self, u: np.ndarray) -> None:
         """One step's applied inputs (B * N, m) of every swarm."""

@@ -1,0 +1,1 @@
+"""Copyable examples that train flockenv with other RL libraries (RLlib, ...)."""
