@@ -31,7 +31,7 @@ from flockenv.features import (
 from flockenv.geometry import beta_agents, lookahead_reference, rotate_to_body, sigma_map_scalar
 from flockenv.render import SwarmRenderer
 from flockenv.rewards import TERM_NAMES, RewardConfig
-from flockenv.scenarios import Scenario, initial_states, make_scenario
+from flockenv.scenarios import Scenario, check_real, initial_states, make_scenario
 
 OBS_MODES = ("flat", "local")
 INFO_MODES = ("full", "minimal", "verbose")
@@ -212,12 +212,12 @@ class FlockingEnv(ParallelEnv, EzPickle):
         if reward is not None and not isinstance(reward, RewardConfig):
             raise ValueError(f"reward must be a RewardConfig, got {type(reward).__name__}")
         self.reward_config = reward if reward is not None else RewardConfig()
-        self.transient_skip = _real("transient_skip", transient_skip)
+        self.transient_skip = check_real("transient_skip", transient_skip)
         if not np.isfinite(self.transient_skip) or self.transient_skip < 0:
             raise ValueError(f"transient_skip must be a finite number of seconds >= 0, got {transient_skip!r}")
         for name, value in (("position_noise", position_noise), ("state_noise", state_noise),
                             ("actuator_noise", actuator_noise)):
-            if not np.isfinite(_real(name, value)) or value < 0:
+            if not np.isfinite(check_real(name, value)) or value < 0:
                 raise ValueError(f"{name} must be a finite standard deviation >= 0, got {value}")
         self.position_noise = float(position_noise)
         self.state_noise = float(state_noise)
@@ -630,13 +630,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
             for agent, a, b in zip(self.agents, [0, *ends[:-1]], ends, strict=True):
                 infos[agent]["neighbours"] = names[a:b]
         return infos
-
-
-def _real(name: str, value: Any) -> float:
-    """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
-    return float(value)
 
 
 def _count(name: str, value: Any, minimum: int) -> int:

@@ -69,12 +69,12 @@ class Scenario:
         if isinstance(self.n_agents, bool) or not isinstance(self.n_agents, numbers.Integral) or self.n_agents < 1:
             raise ValueError(f"n_agents must be a positive integer, got {self.n_agents!r}")
         for name in ("duration", "d", "r_c", "r_beta", "d_l", "epsilon", "dt", "mass", "inertia"):
-            value = _real(name, getattr(self, name))
+            value = check_real(name, getattr(self, name))
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be positive and finite, got {value}")
-        if not _real("d_beta", self.d_beta) >= 0:
+        if not check_real("d_beta", self.d_beta) >= 0:
             raise ValueError(f"d_beta must be >= 0, got {self.d_beta}")
-        if not np.isfinite(_real("init_speed", self.init_speed)) or self.init_speed < 0:
+        if not np.isfinite(check_real("init_speed", self.init_speed)) or self.init_speed < 0:
             raise ValueError(f"init_speed must be finite and >= 0, got {self.init_speed}")
         if self.d >= self.r_c:
             raise ValueError(f"desired distance d={self.d} must be smaller than r_c={self.r_c}")
@@ -120,7 +120,7 @@ class Scenario:
         return replace(self, **overrides)
 
 
-def _real(name: str, value: object) -> float:
+def check_real(name: str, value: object) -> float:
     """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a bool)."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
@@ -233,5 +233,5 @@ def initial_states(scenario: Scenario, spec: str | np.ndarray, rng: np.random.Ge
     return states
 
 
-__all__ = ["Scenario", "free_flocking", "obstacles", "SCENARIOS", "make_scenario", "initial_states",
+__all__ = ["Scenario", "check_real", "free_flocking", "obstacles", "SCENARIOS", "make_scenario", "initial_states",
            "paper_initial_states", "random_initial_states", "PAPER_OBSTACLES"]
