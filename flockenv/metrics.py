@@ -285,7 +285,7 @@ class RunningSummary:
 
     def add_inputs(self, u: np.ndarray) -> None:
         """One step's applied inputs (B * N, m) of every swarm."""
-        self.u_sq_sum += (u * u).sum(axis=1)
+        np.add(self.u_sq_sum, np.add.reduce(u * u, axis=1), out=self.u_sq_sum)  # += (u * u).sum(axis=1)
 
     def summaries(self, swarms: np.ndarray, steps: np.ndarray, j_q: np.ndarray) -> list[EpisodeSummary]:
         """The summaries of ``swarms`` after ``steps`` steps each, with their current J_q (eq. 31)."""
