@@ -71,6 +71,7 @@ class SwarmVecEnv(VecEnv):
             if n_envs < 1:
                 raise ValueError(f"n_envs must be >= 1, got {n_envs}")
             env_kwargs.setdefault("obs_mode", "flat")
+            env_kwargs.setdefault("record_trajectory", False)  # RL: constant memory; summaries are kept online
             env_fns = [lambda: FlockingEnv(**env_kwargs)] * n_envs
         elif env_kwargs:
             raise TypeError("pass either env_fns or env keyword arguments, not both")

@@ -35,7 +35,8 @@ def zero_actions(venv: SwarmVecEnv) -> np.ndarray:
 
 
 def test_rows_spaces_and_vec_env_api():
-    venv = small_venv(n_envs=3)
+    assert not small_venv(n_envs=1).envs[0].record_trajectory  # no log by default: constant memory
+    venv = small_venv(n_envs=3, record_trajectory=True)
     assert venv.num_envs == 12 and venv.n_copies == 3 and venv.n_agents == 4
     obs = venv.reset()
     assert obs.shape == (12, 50) and obs.dtype == np.float32

@@ -1,0 +1,39 @@
+"""Stored reference rollouts: both controllers on the float64 env end where they ended before issue 13.
+
+``tests/data/reference_rollouts.json`` holds the final states and last rewards of short runs recorded at
+commit 66f6602; refactors of the env or the controllers must reproduce them (to 1e-10: bit for bit on
+this machine, with room for another BLAS's last digit).
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import flockenv
+from policies.nldmpf import NLDMPF
+from policies.olfati_saber import OlfatiSaber
+
+REFERENCE = json.loads((Path(__file__).parent / "data" / "reference_rollouts.json").read_text())["rollouts"]
+CASES = {  # name: (policy factory, scenario, steps, env options)
+    "nldmpf_ff": (lambda: NLDMPF.from_paper("free_flocking"), "free_flocking", 12, {}),
+    "nldmpf_obs": (lambda: NLDMPF.from_paper("obstacles"), "obstacles", 8, {}),
+    "nldmpf_orig": (lambda: NLDMPF.from_paper("free_flocking", solver="original"), "free_flocking", 5, {}),
+    "os_obs": (OlfatiSaber.from_paper, "obstacles", 300, {"dt": 0.02}),
+    "os_ff": (OlfatiSaber.from_paper, "free_flocking", 200, {"dt": 0.02}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_rollout_matches_the_stored_reference(name):
+    make_policy, scenario, steps, options = CASES[name]
+    policy = make_policy()
+    env = flockenv.parallel_env(scenario=scenario, obs_mode="local", initial_states="paper", max_steps=steps,
+                                **policy.env_kwargs, **options)
+    obs, _ = env.reset(seed=0)
+    policy.reset(env)
+    while env.agents:
+        obs, rewards, _, _, _ = env.step(policy.act(obs))
+    np.testing.assert_allclose(env.states, REFERENCE[name]["states"], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(list(rewards.values()), REFERENCE[name]["rewards"], rtol=1e-10, atol=1e-10)
