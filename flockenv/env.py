@@ -98,7 +98,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     ## Rewards
     Per agent, the sum of the terms of :class:`~flockenv.rewards.RewardConfig` (lattice
     deviation via the sigma-map, goal tracking, progress, alignment, obstacle clearance,
-    input effort, collision penalty); every term is in ``infos[agent]["reward_terms"]``.
+    input effort, collision penalty); every term is in ``infos[agent]["reward_<term>"]``.
 
     ## Starting State
     ``initial_states="paper"``: the original runs' states (shipped with the package);
@@ -141,8 +141,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
     | render_mode | None | "rgb_array" or "human" (a live window, drawn every step; a warning without a display) |
     | render_speed | 1.0 | real-time factor of ``render_mode="human"`` (10: ten simulated seconds per second) |
     | dynamics | "unicycle" | "unicycle" (eq. 30) or "double_integrator" |
-    | max_neighbours | flat 6, local min(N-1, 32) | K |
-    | max_obstacles | flat 2, local number of obstacles | K_o |
+    | max_neighbours | flat 6, local max(1, min(N-1, 32)) | K (local: >= 1) |
+    | max_obstacles | flat 2, local max(1, number of obstacles) | K_o (local: >= 1) |
     | reward | RewardConfig() | reward weights |
     | transient_skip | 5.0 | seconds left out of ``min_d_a`` in the episode summary |
     | position_noise | 0.0 | std [m] of Gaussian noise on sensed positions (own and neighbours') |
@@ -195,7 +195,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        if not (isinstance(render_speed, (int, float)) and np.isfinite(render_speed) and render_speed > 0):
+        if not (np.isfinite(check_real("render_speed", render_speed)) and render_speed > 0):
             raise ValueError(f"render_speed must be a positive real-time factor, got {render_speed!r}")
         if infos not in INFO_MODES:
             raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
@@ -208,7 +208,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self.render_mode = render_mode
         self.model: Dynamics = make_dynamics(dynamics, sc.dt, sc.mass, sc.inertia, sc.u_max)
         self.dt = sc.dt
-        self.max_steps = sc.max_steps if max_steps is None else _count("max_steps", max_steps, minimum=1)
+        steps_name = "max_steps" if max_cycles is None else "max_cycles"
+        self.max_steps = sc.max_steps if max_steps is None else _count(steps_name, max_steps, minimum=1)
         if reward is not None and not isinstance(reward, RewardConfig):
             raise ValueError(f"reward must be a RewardConfig, got {type(reward).__name__}")
         self.reward_config = reward if reward is not None else RewardConfig()
@@ -541,7 +542,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             dtype = self.dtype
             columns = {
                 "state": x.astype(dtype),
-                "neighbour_ids": nb_idx,
+                "neighbour_ids": nb_idx.copy(),  # not a view of the env's geometry
                 "neighbour_states": np.where(nb_mask[..., None], x_nb, 0.0).astype(dtype, copy=False),
                 "neighbour_mask": nb_mask.astype(np.int8),
                 "beta_points": np.where(ob_mask[..., None], beta_pts, 0.0).astype(dtype, copy=False),

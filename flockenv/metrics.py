@@ -44,7 +44,7 @@ def edge_distances(q: np.ndarray, r_c: float) -> np.ndarray:
 
 def irregularity_of_distances(dist: np.ndarray, d: float) -> float:
     """J_q of eq. (31) from the edge distances |q_ij|; inf when there is no edge (no lattice at all, as d_a
-    is inf without a pair: finite infos stay comparable, and NaN != NaN would break seed and equality checks)."""
+    is inf without a pair: infos stay comparable, since NaN != NaN would break seed and equality checks)."""
     if not len(dist):
         return float("inf")
     e = np.asarray(dist, dtype=float) - d
@@ -214,7 +214,8 @@ class RunningSummary:
     Needs no stored trajectory: d_a and d_o of each new sample (:meth:`add_sample`) update the running
     min_d_a (samples at t >= ``transient_skip`` only, t_0 = 0), min_d_o and the first and last step with an
     obstacle within r_beta (t_o); each step's applied inputs (:meth:`add_inputs`) update the sums of |u|^2
-    behind the RMS input. The same values as :func:`episode_summary` of the whole trajectory.
+    behind the RMS input. The values of :func:`episode_summary` of the whole trajectory (the RMS input to
+    rounding: it sums step by step, ``np.mean`` pairwise).
     """
 
     def __init__(self, n_swarms: int, n_agents: int, dt: float, transient_skip: float, r_beta: float) -> None:
@@ -233,9 +234,8 @@ class RunningSummary:
 
     def reset(self, swarms: np.ndarray | slice = slice(None)) -> None:
         """Start new episodes for ``swarms`` (their first sample follows with :meth:`add_sample`)."""
-        rows = (np.asarray(swarms)[:, None] * self.n_agents + np.arange(self.n_agents)).reshape(-1) \
-            if not isinstance(swarms, slice) else swarms
-        self.u_sq_sum[rows] = 0.0
+        swarms = np.arange(self.n_swarms)[swarms] if isinstance(swarms, slice) else np.asarray(swarms)
+        self.u_sq_sum.reshape(self.n_swarms, self.n_agents)[swarms] = 0.0
         for arr in (self.min_d_a, self.min_d_o):
             arr[swarms] = np.inf
         self.first_near[swarms] = -1

@@ -1,6 +1,6 @@
 """Per-agent rewards for learning, built from the paper's cost terms.
 
-Each term is reported by name in ``infos[agent]["reward_terms"]``; the reward is their sum.
+Each term is reported by name as ``infos[agent]["reward_<term>"]``; the reward is their sum.
 All terms are <= 0 except ``progress``.
 """
 

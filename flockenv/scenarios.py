@@ -72,8 +72,8 @@ class Scenario:
             value = check_real(name, getattr(self, name))
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be positive and finite, got {value}")
-        if not check_real("d_beta", self.d_beta) >= 0:
-            raise ValueError(f"d_beta must be >= 0, got {self.d_beta}")
+        if not (np.isfinite(check_real("d_beta", self.d_beta)) and self.d_beta >= 0):
+            raise ValueError(f"d_beta must be finite and >= 0, got {self.d_beta}")
         if not np.isfinite(check_real("init_speed", self.init_speed)) or self.init_speed < 0:
             raise ValueError(f"init_speed must be finite and >= 0, got {self.init_speed}")
         if self.d >= self.r_c:
@@ -84,11 +84,13 @@ class Scenario:
         low, high = _pair("init_low", self.init_low), _pair("init_high", self.init_high)
         if not np.all(low <= high):
             raise ValueError(f"init_low {self.init_low} must not exceed init_high {self.init_high}")
+        if self.obstacles is None:
+            object.__setattr__(self, "obstacles", ())  # None: no obstacles (frozen: set once, here)
         obstacles = _obstacle_rows(self.obstacles)
         if np.any(obstacles[:, 2] <= 0):
             raise ValueError(f"obstacles must be (x, y, r) rows with r > 0, got {self.obstacles}")
-        if self.target is not None and (len(self.target) != 2 or not np.all(np.isfinite(_pair("target", self.target)))):
-            raise ValueError(f"target must be a finite (x, y) pair or None, got {self.target}")
+        if self.target is not None:
+            _pair("target", self.target)
 
     @property
     def obstacle_array(self) -> np.ndarray:
@@ -109,8 +111,8 @@ class Scenario:
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise TypeError(f"unknown scenario option(s) {unknown}; valid: {sorted(names)}")
-        if "obstacles" in overrides and overrides["obstacles"] is not None:
-            rows = _obstacle_rows(overrides["obstacles"])
+        if "obstacles" in overrides:
+            rows = _obstacle_rows(overrides["obstacles"])  # None: no obstacles
             overrides["obstacles"] = tuple(tuple(float(v) for v in row) for row in rows)
         for name in ("target", "u_max", "init_low", "init_high"):
             if name in overrides and overrides[name] is not None:
@@ -146,7 +148,8 @@ def _obstacle_rows(obstacles: object) -> np.ndarray:
         arr = np.asarray(obstacles, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"obstacles must be (K, 3) rows (x, y, r), got {obstacles!r}") from None
-    if arr.ndim != 2 or arr.shape[1] != 3 or not np.all(np.isfinite(arr)):
+    if arr.ndim != 2 or arr.shape[1] != 3 or np.asarray(obstacles).dtype.kind not in "iuf" \
+            or not np.all(np.isfinite(arr)):
         raise ValueError(f"obstacles must be a finite (K, 3) array of rows (x, y, r), got shape {arr.shape}: "
                          f"{obstacles!r}")
     return arr

@@ -58,7 +58,7 @@ class FlockingClass(TaskClass):
         return self.config.get("render_mode") == "rgb_array"  # env.render() returns an RGB array then
 
     def max_steps(self, env: EnvBase) -> int:
-        return flockenv.parallel_env(scenario=self.name.lower(), **self.config).max_steps
+        return flockenv.parallel_env(**{"scenario": self.name.lower(), **self.config}).max_steps  # as get_env_fun
 
     def group_map(self, env: EnvBase) -> dict[str, list[str]]:
         return env.group_map

@@ -157,6 +157,24 @@ def test_no_zero_size_space(n, scenario):
         flockenv.parallel_env(scenario=scenario, obs_mode="local", max_obstacles=0)
 
 
+def test_accepted_forms_of_settings():
+    env = flockenv.parallel_env(scenario="obstacles", obstacles=np.array([[35.0, 35.0, 6.0]]),
+                                target=np.array([85, 85]), u_max=np.array([2.0, 1.0]), max_steps=10.0,
+                                n_agents=np.int64(5), dt=np.float32(0.25), render_speed=np.float32(2.0))
+    assert env.n_obstacles == 1 and env.max_steps == 10 and env.scenario.n_agents == 5
+    assert env.scenario.u_max == (2.0, 1.0) and env.scenario.target == (85.0, 85.0)
+    assert flockenv.parallel_env(scenario="obstacles", obstacles=None).n_obstacles == 0
+
+
+def test_running_summary_resets_whole_swarms():
+    summary = metrics.RunningSummary(4, 3, 0.3, 5.0, 8.4)
+    summary.u_sq_sum[:] = 1.0
+    summary.reset(slice(2, 4))
+    np.testing.assert_array_equal(summary.u_sq_sum, [1.0] * 6 + [0.0] * 6)
+    summary.reset(np.array([0]))
+    np.testing.assert_array_equal(summary.u_sq_sum, [0.0] * 3 + [1.0] * 3 + [0.0] * 6)
+
+
 def test_spaces_dicts_and_max_cycles_alias():
     env = flockenv.parallel_env(scenario="free_flocking", max_cycles=7)
     assert env.max_steps == 7
@@ -190,6 +208,11 @@ BAD_SETTINGS = [
     (dict(position_noise="a"), "position_noise"),
     (dict(reward={"goal": 1.0}), "reward"),
     (dict(record_trajectory="yes"), "record_trajectory"),
+    (dict(obstacles=[["35", "35", "6"]]), "obstacles"),
+    (dict(target=5.0), "target"),
+    (dict(d_beta=float("inf")), "d_beta"),
+    (dict(render_speed=True), "render_speed"),
+    (dict(max_cycles=0), "max_cycles"),
 ]
 
 
