@@ -24,11 +24,17 @@ the robots' density, with as many env copies as keep ``B * N`` rows), then on th
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
+import inspect
 import json
 import math
+import re
+import textwrap
 import time
-from dataclasses import asdict, dataclass, field
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -70,8 +76,9 @@ class TrainConfig:
     max_neighbours: int = 6
     max_obstacles: int = 2
     scenario_options: dict[str, Any] = field(default_factory=dict)
+    """Scenario fields, KEY=VALUE with JSON values, e.g. init_high="[12,12]"."""
     reward: dict[str, Any] = field(default_factory=dict)
-    """RewardConfig overrides."""
+    """RewardConfig weights, KEY=VALUE."""
     normalize_obs: bool = True
     normalize_reward: bool = True
     vec_env: str = "auto"
@@ -79,6 +86,7 @@ class TrainConfig:
     copies), "swarm" (:class:`~flockenv.sb3_vec.SwarmVecEnv`, one FlockingEnv per copy) or "auto" (batched
     unless the env options need FlockingEnv, e.g. sensor noise). Both give the same observations and rewards."""
     curriculum: bool = False
+    """Train on smaller swarms first, then on the full N."""
     curriculum_agents: list[int] = field(default_factory=list)
     """Swarm sizes of the stages before the full N (default: about N / 2)."""
     curriculum_fraction: float = 0.3
@@ -99,6 +107,7 @@ class TrainConfig:
     buffer_size: int = 300_000
     """SAC replay buffer size."""
     learning_starts: int = 2_000
+    """SAC: steps before the first update."""
     gradient_steps: int = 4
     """SAC: gradient steps per VecEnv step."""
     eval_freq: int = 20_000
@@ -110,6 +119,7 @@ class TrainConfig:
     """Episodes of the final comparison with the zero-input and random policies (0: none)."""
     torch_threads: int = 1
     tensorboard: bool = False
+    """Also write TensorBoard logs to OUT/tensorboard."""
     progress: bool = True
     verbose: int = 0
     name: str | None = None
@@ -474,67 +484,66 @@ def parse_pairs(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
+CHOICES: dict[str, Any] = {"scenario": sorted(flockenv.SCENARIOS), "algo": ALGOS, "initial_states": ("random", "paper"),
+                           "dynamics": ("unicycle", "double_integrator"), "vec_env": VEC_ENVS,
+                           "lr_schedule": ("constant", "linear")}
+"""The allowed values of the :class:`TrainConfig` fields that have a fixed set."""
+FLAG_ALIASES = {"scenario_options": ("--scenario-option",)}
+"""Further spellings of a field's option (earlier versions' names)."""
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of the dataclass ``cls`` (its documentation, reused as ``--help``)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for node, after in zip(body, body[1:], strict=False):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr) \
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
+            text = re.sub(r":\w+:`~?(?:[\w.]*\.)?(\w+)`", r"\1", " ".join(after.value.value.split()))  # RST roles
+            docs[node.target.id] = text.replace("``", "").replace("%", "%%")
+    return docs
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One option per :class:`TrainConfig` field, from its type, default and docstring: ``--field-name VALUE``;
+    a bool field is a switch (``--name`` if it defaults to False, ``--no-name`` if True), a list takes several
+    values, a dict ``KEY=VALUE`` pairs."""
+    hints, docs, default = typing.get_type_hints(TrainConfig), field_docs(TrainConfig), TrainConfig()
+    for f in fields(TrainConfig):
+        name, value, hint = f.name, getattr(default, f.name), hints[f.name]
+        flag, help_ = "--" + name.replace("_", "-"), docs.get(name)
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if hint is bool:
+            switch = f"--no-{name.replace('_', '-')}" if value else flag
+            parser.add_argument(switch, dest=name, action="store_false" if value else "store_true", help=help_)
+        elif origin is dict:
+            parser.add_argument(flag, *FLAG_ALIASES.get(name, ()), dest=name, nargs="*", default=[],
+                                metavar="KEY=VALUE", help=help_)
+        elif origin is list:
+            parser.add_argument(flag, dest=name, nargs="+", type=args[0], default=list(value), help=help_)
+        else:
+            scalar = next(a for a in args if a is not type(None)) if origin in (typing.Union, types.UnionType) \
+                else hint
+            parser.add_argument(flag, dest=name, type=scalar, default=value, choices=CHOICES.get(name), help=help_)
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`TrainConfig` of parsed options (``KEY=VALUE`` lists become dicts)."""
+    hints = typing.get_type_hints(TrainConfig)
+    values = {f.name: getattr(args, f.name) for f in fields(TrainConfig)}
+    for name, value in values.items():
+        if typing.get_origin(hints[name]) is dict:
+            values[name] = parse_pairs(value)
+    return TrainConfig(**values)
+
+
 def main(argv: list[str] | None = None) -> Path:
-    d = TrainConfig()
     p = argparse.ArgumentParser(description="Train a parameter-shared SB3 policy on a flockenv scenario.")
-    p.add_argument("--scenario", default=d.scenario, choices=sorted(flockenv.SCENARIOS))
-    p.add_argument("--total-timesteps", type=int, default=d.total_timesteps, help="robot-steps over all stages")
     p.add_argument("--out", required=True, help="output folder (a new one if it already holds results)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds results")
-    p.add_argument("--algo", default=d.algo, choices=ALGOS)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--n-envs", type=int, default=d.n_envs, help="env copies B (B * N rows)")
-    p.add_argument("--n-agents", type=int, default=None, help="robots N (default: the scenario's)")
-    p.add_argument("--initial-states", default=d.initial_states, choices=["random", "paper"])
-    p.add_argument("--episode-steps", type=int, default=None, help="truncation step (default: duration / dt)")
-    p.add_argument("--dt", type=float, default=None)
-    p.add_argument("--dynamics", default=d.dynamics, choices=["unicycle", "double_integrator"])
-    p.add_argument("--max-neighbours", type=int, default=d.max_neighbours)
-    p.add_argument("--max-obstacles", type=int, default=d.max_obstacles)
-    p.add_argument("--scenario-option", nargs="*", default=[], metavar="KEY=VALUE",
-                   help='scenario fields, JSON values, e.g. init_high="[12,12]"')
-    p.add_argument("--reward", nargs="*", default=[], metavar="KEY=VALUE", help="RewardConfig weights")
-    p.add_argument("--no-normalize-reward", action="store_true")
-    p.add_argument("--vec-env", default=d.vec_env, choices=VEC_ENVS,
-                   help="training VecEnv: batched (one numpy step for all copies), swarm (FlockingEnv per copy), auto")
-    p.add_argument("--curriculum", action="store_true", help="smaller swarms first, then the full N")
-    p.add_argument("--curriculum-agents", type=int, nargs="+", default=[])
-    p.add_argument("--curriculum-fraction", type=float, default=d.curriculum_fraction)
-    p.add_argument("--learning-rate", type=float, default=d.learning_rate)
-    p.add_argument("--lr-schedule", default=d.lr_schedule, choices=["constant", "linear"])
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--n-steps", type=int, default=d.n_steps)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--n-epochs", type=int, default=d.n_epochs)
-    p.add_argument("--ent-coef", type=float, default=d.ent_coef)
-    p.add_argument("--log-std-init", type=float, default=d.log_std_init)
-    p.add_argument("--net-arch", type=int, nargs="+", default=d.net_arch)
-    p.add_argument("--gradient-steps", type=int, default=d.gradient_steps, help="SAC")
-    p.add_argument("--learning-starts", type=int, default=d.learning_starts, help="SAC")
-    p.add_argument("--eval-freq", type=int, default=d.eval_freq, help="timesteps between evaluations (0: none)")
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
-    p.add_argument("--checkpoint-freq", type=int, default=d.checkpoint_freq, help="timesteps (0: none)")
-    p.add_argument("--final-eval-episodes", type=int, default=d.final_eval_episodes)
-    p.add_argument("--torch-threads", type=int, default=d.torch_threads)
-    p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard logs to OUT/tensorboard")
-    p.add_argument("--name", default=None, help="policy name in tables (default: the algo)")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--verbose", type=int, default=0)
+    add_config_arguments(p)
     a = p.parse_args(argv)
-    cfg = TrainConfig(
-        scenario=a.scenario, total_timesteps=a.total_timesteps, algo=a.algo, seed=a.seed, n_envs=a.n_envs,
-        n_agents=a.n_agents, initial_states=a.initial_states, episode_steps=a.episode_steps, dt=a.dt,
-        dynamics=a.dynamics, max_neighbours=a.max_neighbours, max_obstacles=a.max_obstacles,
-        scenario_options=parse_pairs(a.scenario_option), reward=parse_pairs(a.reward),
-        normalize_reward=not a.no_normalize_reward, vec_env=a.vec_env, curriculum=a.curriculum,
-        curriculum_agents=a.curriculum_agents,
-        curriculum_fraction=a.curriculum_fraction, learning_rate=a.learning_rate,
-        lr_schedule=a.lr_schedule, gamma=a.gamma, n_steps=a.n_steps,
-        batch_size=a.batch_size, n_epochs=a.n_epochs, ent_coef=a.ent_coef, log_std_init=a.log_std_init,
-        net_arch=a.net_arch, gradient_steps=a.gradient_steps, learning_starts=a.learning_starts,
-        eval_freq=a.eval_freq, eval_episodes=a.eval_episodes, checkpoint_freq=a.checkpoint_freq,
-        final_eval_episodes=a.final_eval_episodes, torch_threads=a.torch_threads, tensorboard=a.tensorboard,
-        progress=not a.no_progress, verbose=a.verbose, name=a.name)
+    cfg = config_from_args(a)
     out = output_dir(a.out, a.force)
     model_path = train(cfg, out)
     config = json.loads((out / "config.json").read_text())

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import copy
+import dataclasses
 import json
 
 import numpy as np
@@ -304,3 +306,21 @@ def test_training_venv_auto_falls_back_for_noise_and_batched_refuses_it():
         train_rl.make_training_venv("batched", 1, 0, kwargs)
     with pytest.raises(ValueError, match="vec_env"):
         train_rl.TrainConfig(vec_env="gpu")
+
+
+def test_cli_has_one_option_per_config_field():
+    parser = argparse.ArgumentParser()
+    train_rl.add_config_arguments(parser)
+    assert train_rl.config_from_args(parser.parse_args([])) == train_rl.TrainConfig()
+    dests = {action.dest for action in parser._actions}
+    assert {f.name for f in dataclasses.fields(train_rl.TrainConfig)} <= dests
+    args = parser.parse_args(["--no-normalize-obs", "--gae-lambda", "0.9", "--clip-range", "0.1", "--buffer-size",
+                              "1000", "--scenario-option", "init_high=[12,12]", "--reward", "goal=0.5",
+                              "--net-arch", "32", "32", "--n-agents", "5", "--curriculum", "--algo", "sac"])
+    cfg = train_rl.config_from_args(args)
+    assert (cfg.normalize_obs, cfg.gae_lambda, cfg.clip_range, cfg.buffer_size) == (False, 0.9, 0.1, 1000)
+    assert cfg.scenario_options == {"init_high": [12, 12]} and cfg.reward == {"goal": 0.5}
+    assert (cfg.net_arch, cfg.n_agents, cfg.curriculum, cfg.algo) == ([32, 32], 5, True, "sac")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--algo", "dqn"])
+    assert "Robot-steps" in parser.format_help() and ":class:" not in parser.format_help()
