@@ -352,38 +352,3 @@ def test_ppo_smoke_run():
     assert {"r", "l", "t", "J_q_final"} <= set(model.ep_info_buffer[0])
     actions, _ = model.predict(venv.reset(), deterministic=True)
     assert actions.shape == (8, 2)
-
-
-# ---------------------------------------------------------------- the benchmark sections of this env
-
-def test_benchmark_vector_and_scale_sections_run(tmp_path):
-    from experiments import benchmark
-
-    args = benchmark.parse_args(["vector", "--batch-sizes", "1", "3", "--robots-per-swarm", "4", "--repeats", "1",
-                                 "--min-time", "0.01", "--scale-sizes", "8", "70", "--out", str(tmp_path)])
-    vector = benchmark.bench_vector(args)
-    assert [r["n_envs"] for r in vector["rows"]] == [1, 3] and vector["best"]["agent_steps_per_s"] > 0
-    scale = benchmark.bench_scale(args)
-    assert [r["neighbour_search"] for r in scale["rows"]] == ["dense", "grid"]
-    assert "a_last_two" in scale["fits"]["batched"] and "N log N" in scale["table"]
-    assert benchmark.fit_exponent([10, 100, 1000], [1.0, 10.0, 100.0]) == pytest.approx(1.0)
-
-
-def test_benchmark_worker_protocol():
-    import os
-    import sys
-
-    from experiments import benchmark
-
-    real = os.path.realpath(sys.executable)
-    if real == os.path.abspath(sys.executable):
-        pytest.skip("no second path to this interpreter")
-    other = benchmark.OtherSimulators(real)  # another path: served by a worker process
-    try:
-        assert other.proc is not None
-        versions = other("versions")
-        assert versions["numpy"] == np.__version__
-        with pytest.raises(RuntimeError, match="benchmark worker"):
-            other("mpe2", n_agents=0, min_time=0.0) if versions["mpe2"] else other("no_such_fn")
-    finally:
-        other.close()

@@ -1,0 +1,52 @@
+"""experiments/benchmark.py: its sections run on tiny settings, its worker protocol, MPE2's module lookup."""
+
+import os
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from experiments import benchmark
+
+
+def test_benchmark_vector_and_scale_sections_run(tmp_path):
+    args = benchmark.parse_args(["vector", "--batch-sizes", "1", "3", "--robots-per-swarm", "4", "--repeats", "1",
+                                 "--min-time", "0.01", "--scale-sizes", "8", "70", "--out", str(tmp_path)])
+    vector = benchmark.bench_vector(args)
+    assert [r["n_envs"] for r in vector["rows"]] == [1, 3] and vector["best"]["agent_steps_per_s"] > 0
+    scale = benchmark.bench_scale(args)
+    assert [r["neighbour_search"] for r in scale["rows"]] == ["dense", "grid"]
+    assert "a_last_two" in scale["fits"]["batched"] and "N log N" in scale["table"]
+    assert benchmark.fit_exponent([10, 100, 1000], [1.0, 10.0, 100.0]) == pytest.approx(1.0)
+
+
+def test_benchmark_worker_protocol():
+    real = os.path.realpath(sys.executable)
+    if real == os.path.abspath(sys.executable):
+        pytest.skip("no second path to this interpreter")
+    other = benchmark.OtherSimulators(real)  # another path: served by a worker process
+    try:
+        assert other.proc is not None
+        versions = other("versions")
+        assert versions["numpy"] == np.__version__
+        with pytest.raises(RuntimeError, match="benchmark worker"):
+            other("mpe2", n_agents=0, min_time=0.0) if versions["mpe2"] else other("no_such_fn")
+    finally:
+        other.close()
+
+
+def test_mpe2_simple_spread_takes_the_newest_version(monkeypatch):
+    import importlib
+    import pkgutil
+
+    fake = types.ModuleType("mpe2")
+    fake.__path__ = []
+    monkeypatch.setitem(sys.modules, "mpe2", fake)
+    names = ["simple_spread_v3", "simple_spread_v10", "simple_tag_v4", "simple_spread_v4"]
+    monkeypatch.setattr(pkgutil, "iter_modules", lambda path: [types.SimpleNamespace(name=n) for n in names])
+    monkeypatch.setattr(importlib, "import_module", lambda name: name)
+    assert benchmark.mpe2_simple_spread() == "mpe2.simple_spread_v10"
+    names[:] = ["simple_tag_v4"]
+    with pytest.raises(ImportError, match="simple_spread"):
+        benchmark.mpe2_simple_spread()
