@@ -191,17 +191,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
             overrides["dt"] = dt
         self.scenario: Scenario = make_scenario(scenario, **overrides)
         sc = self.scenario
-        if obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        if not (np.isfinite(check_real("render_speed", render_speed)) and render_speed > 0):
-            raise ValueError(f"render_speed must be a positive real-time factor, got {render_speed!r}")
-        if infos not in INFO_MODES:
-            raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
+        self._check_modes(obs_mode, render_mode, render_speed, infos, record_trajectory)
         self.dtype = _float_dtype(dtype)
-        if not isinstance(record_trajectory, (bool, np.bool_)):
-            raise ValueError(f"record_trajectory must be True or False, got {record_trajectory!r}")
         self.record_trajectory = bool(record_trajectory)
         self.obs_mode = obs_mode
         self.info_mode = infos
@@ -223,28 +214,65 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self.position_noise = float(position_noise)
         self.state_noise = float(state_noise)
         self.actuator_noise = float(actuator_noise)
+        self._initial_spec = self._checked_initial_spec(initial_states)
+        self.n_obstacles = len(sc.obstacles)
+        self.max_neighbours, self.max_obstacles = self._observation_slots(max_neighbours, max_obstacles)
+        self._warn_about_layout()
+        self._make_spaces()
+        self._obstacles = sc.obstacle_array
+        self._target = sc.target_array
+        self._sigma_d = float(sigma_map_scalar(sc.d, sc.epsilon))
+        self._sigma_d_beta = float(sigma_map_scalar(sc.d_beta, sc.epsilon))
+        self._rng = np.random.default_rng()
+        self._renderer = SwarmRenderer(render_mode, dt=sc.dt, realtime_factor=float(render_speed)) \
+            if render_mode is not None else None
+        self._x = np.zeros((sc.n_agents, self.model.state_dim))
+        self._geo: Geometry | None = None
+        self._summary = metrics.RunningSummary(1, sc.n_agents, sc.dt, self.transient_skip, sc.r_beta)
+
+    def _check_modes(self, obs_mode: str, render_mode: str | None, render_speed: float, infos: str,
+                     record_trajectory: bool) -> None:
+        """``ValueError`` naming the argument for an unknown mode or a bad render speed / log switch."""
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if not (np.isfinite(check_real("render_speed", render_speed)) and render_speed > 0):
+            raise ValueError(f"render_speed must be a positive real-time factor, got {render_speed!r}")
+        if infos not in INFO_MODES:
+            raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
+        if not isinstance(record_trajectory, (bool, np.bool_)):
+            raise ValueError(f"record_trajectory must be True or False, got {record_trajectory!r}")
+
+    def _checked_initial_spec(self, initial_states: str | np.ndarray) -> str | np.ndarray:
+        """``"paper"``, ``"random"`` or a private (N, n) copy; ``"auto"`` resolved. Paper states and arrays are
+        checked now (wrong shape, NaN, none shipped), not at the first reset."""
+        sc = self.scenario
         if isinstance(initial_states, str):
             if initial_states == "auto":
                 initial_states = "paper" if sc.paper_states is not None else "random"
             elif initial_states not in ("paper", "random"):
                 raise ValueError(f"initial_states must be 'paper', 'random', 'auto' or an array, "
                                  f"got {initial_states!r}")
-        n = sc.n_agents
-        if not (isinstance(initial_states, str) and initial_states == "random"):
-            # fail fast (ValueError) on a wrong shape, NaN or missing paper states, not at the first reset
-            checked = scenarios.initial_states(sc, initial_states, np.random.default_rng(0), self.model.state_dim)
-            if not isinstance(initial_states, str):
-                initial_states = checked  # a private copy
-        self._initial_spec = initial_states
-        self.n_obstacles = len(sc.obstacles)
-        # local observations keep at least one (masked) slot: a zero-size Box has no encoder in most RL libraries
-        default_k = 6 if obs_mode == "flat" else max(1, min(n - 1, 32))
-        default_ko = 2 if obs_mode == "flat" else max(1, self.n_obstacles)
-        least = 0 if obs_mode == "flat" else 1
-        self.max_neighbours = default_k if max_neighbours is None else _count("max_neighbours", max_neighbours, least)
-        self.max_obstacles = default_ko if max_obstacles is None else _count("max_obstacles", max_obstacles, least)
-        self._warn_about_layout()
+        if isinstance(initial_states, str) and initial_states == "random":
+            return initial_states
+        checked = scenarios.initial_states(sc, initial_states, np.random.default_rng(0), self.model.state_dim)
+        return initial_states if isinstance(initial_states, str) else checked
 
+    def _observation_slots(self, max_neighbours: int | None, max_obstacles: int | None) -> tuple[int, int]:
+        """K and K_o. Local observations keep at least one (masked) slot: a zero-size Box has no encoder in
+        most RL libraries."""
+        n, flat = self.scenario.n_agents, self.obs_mode == "flat"
+        default_k = 6 if flat else max(1, min(n - 1, 32))
+        default_ko = 2 if flat else max(1, self.n_obstacles)
+        least = 0 if flat else 1
+        return (default_k if max_neighbours is None else _count("max_neighbours", max_neighbours, least),
+                default_ko if max_obstacles is None else _count("max_obstacles", max_obstacles, least))
+
+    def _make_spaces(self) -> None:
+        """Agent names and every space: actions ``Box(-u_max, u_max)``, observations, ``state_space``."""
+        sc = self.scenario
+        n = sc.n_agents
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self._agent_set = frozenset(self.possible_agents)
@@ -257,18 +285,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         self._observation_space = self._make_observation_space()
         self.observation_spaces = dict.fromkeys(self.possible_agents, self._observation_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, self._action_space)
-        nx = self.model.state_dim
-        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * nx,), dtype=self.dtype)
-        self._obstacles = sc.obstacle_array
-        self._target = sc.target_array
-        self._sigma_d = float(sigma_map_scalar(sc.d, sc.epsilon))
-        self._sigma_d_beta = float(sigma_map_scalar(sc.d_beta, sc.epsilon))
-        self._rng = np.random.default_rng()
-        self._renderer = SwarmRenderer(render_mode, dt=sc.dt, realtime_factor=float(render_speed)) \
-            if render_mode is not None else None
-        self._x = np.zeros((n, nx))
-        self._geo: Geometry | None = None
-        self._summary = metrics.RunningSummary(1, n, sc.dt, self.transient_skip, sc.r_beta)
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * self.model.state_dim,), dtype=self.dtype)
 
     # ------------------------------------------------------------------ spaces
 
