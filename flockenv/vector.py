@@ -39,18 +39,10 @@ except ImportError:  # pragma: no cover - exercised only without the "rl" extra
 from flockenv import metrics
 from flockenv.dynamics import Dynamics
 from flockenv.env import AGENT_INFO_KEYS, REWARD_INFO_KEYS, SUMMARY_INFO_KEYS, FlockingEnv
-from flockenv.features import (  # noqa: F401 - re-exported: the per-step helpers lived here before
-    DENSE_MAX_AGENTS,
+from flockenv.features import (
     Geometry,
-    Neighbours,
     choose_neighbour_search,
-    dense_neighbours,
     flat_observations,
-    grid_neighbours,
-    kdtree_neighbours,
-    nearest_beta,
-    nearest_from_pairs,
-    observation_size,
     reward_terms,
     swarm_geometry,
 )

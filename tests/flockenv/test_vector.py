@@ -7,16 +7,9 @@ import pytest
 
 import flockenv
 from flockenv.env import REWARD_INFO_KEYS, SUMMARY_INFO_KEYS
-from flockenv.geometry import nearest_neighbours, neighbour_pairs
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import paper_initial_states
-from flockenv.vector import (
-    BatchedFlockingEnv,
-    dense_neighbours,
-    grid_neighbours,
-    kdtree_neighbours,
-    nearest_from_pairs,
-)
+from flockenv.vector import BatchedFlockingEnv
 
 SWARM_KEYS = ("t", "J_q", "d_a", "d_o", "n_edges", "centroid_to_target")
 
@@ -141,30 +134,6 @@ def test_grid_and_kdtree_paths_agree_with_dense_path():
             np.testing.assert_array_equal(o1, o2)  # the same neighbours and distances, bit for bit
             np.testing.assert_array_equal(dense.last_rewards, venv.last_rewards)
             assert (d1 == d2).all()
-
-
-@pytest.mark.parametrize("n", [1, 2, 7, 60, 1000])
-def test_neighbour_searches_match_geometry(n):
-    rng = np.random.default_rng(n)
-    q = rng.uniform(-3 * np.sqrt(n), 3 * np.sqrt(n), (2, n, 2))
-    d, t, g = dense_neighbours(q, 8.4, 6), kdtree_neighbours(q, 8.4, 6), grid_neighbours(q, 8.4, 6)
-    for field in ("pair_i", "pair_j", "pair_dist", "nb_idx", "nb_dist", "swarm_min", "degree"):
-        np.testing.assert_array_equal(getattr(d, field), getattr(t, field), err_msg=field)
-        np.testing.assert_array_equal(getattr(d, field), getattr(g, field), err_msg=field)
-    for b in range(2):
-        i, j = neighbour_pairs(q[b], 8.4)
-        mine = (d.pair_i // n == b) if n else np.zeros(0, dtype=bool)
-        np.testing.assert_array_equal(d.pair_i[mine] - b * n, i)
-        np.testing.assert_array_equal(d.pair_j[mine] - b * n, j)
-        idx, dist = nearest_neighbours(q[b], 8.4, 6)
-        rows = d.nb_idx[b * n:(b + 1) * n]
-        np.testing.assert_array_equal(np.where(rows >= 0, rows - b * n, -1), idx)
-        np.testing.assert_allclose(d.nb_dist[b * n:(b + 1) * n], dist, rtol=1e-12)
-
-
-def test_nearest_from_pairs_without_edges():
-    idx, dist = nearest_from_pairs(3, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0), 2)
-    assert (idx == -1).all() and np.isinf(dist).all()
 
 
 def test_thousand_robots_kdtree_step():
