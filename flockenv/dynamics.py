@@ -5,7 +5,7 @@ batched env all call these classes, so plant and prediction model cannot drift a
 
 Two models are shipped:
 
-* :class:`Unicycle` -- the paper's nonholonomic wheeled robot, eq. (30), state
+* :class:`Unicycle` -- the paper's nonholonomic wheeled robot, eq. 30, state
   ``[qx, qy, psi, v, omega]``, input ``[F, tau]``, forward Euler.
 * :class:`DoubleIntegrator` -- the textbook flocking agent of Olfati-Saber (2006),
   state ``[qx, qy, vx, vy]``, input ``[ax, ay]``, forward Euler.
@@ -68,7 +68,7 @@ class Dynamics(Protocol):
 
 @dataclass(frozen=True)
 class Unicycle:
-    """Nonholonomic wheeled robot of the paper, eq. (30), forward Euler.
+    """Nonholonomic wheeled robot of the paper, eq. 30, forward Euler.
 
     ``x = [qx, qy, psi, v, omega]``, ``u = [F, tau]``::
 
@@ -85,7 +85,7 @@ class Unicycle:
     inertia: float = 0.25
     """Inertia about the z-axis I_z [kg m^2]."""
     u_max: tuple[float, ...] = (1.0, 1.0)
-    """Input bounds (F_max [N], tau_max [N m]) of eq. (16)."""
+    """Input bounds (F_max [N], tau_max [N m]) of eq. 16."""
 
     def __post_init__(self) -> None:
         _check_positive(dt=self.dt, mass=self.mass, inertia=self.inertia)
@@ -102,7 +102,7 @@ class Unicycle:
         psi, v, omega = x[..., 2], x[..., 3], x[..., 4]
         dt = self.dt
         out = np.empty(x.shape if x.shape[:-1] == u.shape[:-1] else np.broadcast_shapes(x.shape, u.shape[:-1] + (5,)))
-        out[..., 0] = x[..., 0] + dt * np.cos(psi) * v  # eq. (30)
+        out[..., 0] = x[..., 0] + dt * np.cos(psi) * v  # eq. 30
         out[..., 1] = x[..., 1] + dt * np.sin(psi) * v
         out[..., 2] = psi + dt * omega
         out[..., 3] = v + dt * u[..., 0] / self.mass
@@ -143,7 +143,7 @@ class Unicycle:
         return np.asarray(x)[..., 3:5]
 
     def curvature(self, x: np.ndarray, u: np.ndarray, lam: np.ndarray) -> np.ndarray:
-        # second derivatives of eq. (30): only qx+ = qx + T cos(psi) v and qy+ = qy + T sin(psi) v are nonlinear
+        # second derivatives of eq. 30: only qx+ = qx + T cos(psi) v and qy+ = qy + T sin(psi) v are nonlinear
         x, lam = np.asarray(x, dtype=float), np.asarray(lam, dtype=float)
         psi, v = x[..., 2], x[..., 3]
         c, s = np.cos(psi), np.sin(psi)
@@ -208,7 +208,7 @@ class DoubleIntegrator:
 
 
 def rollout(model: Dynamics, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """Simulate eq. (2): states ``x_1..x_H`` (..., H, n) from ``x0`` (..., n) and ``U`` (..., H, m)."""
+    """Simulate eq. 2: states ``x_1..x_H`` (..., H, n) from ``x0`` (..., n) and ``U`` (..., H, m)."""
     X = np.empty(U.shape[:-1] + (model.state_dim,))
     x = np.asarray(x0, dtype=float)
     for ell in range(U.shape[-2]):

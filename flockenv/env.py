@@ -58,7 +58,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     """Swarm of nonholonomic robots flocking among obstacles towards a target.
 
     ## Description
-    N robots with the dynamics of eq. (30) of "Nonlinear Distributed Model Predictive
+    N robots with the dynamics of eq. 30 of "Nonlinear Distributed Model Predictive
     Flocking with Obstacle Avoidance" (forward Euler, ``psi+ = psi + T omega``) form an
     alpha-lattice with inter-agent distance ``d`` (Sec. 3.1), optionally reach a static
     gamma-agent (Sec. 3.2) and avoid static circular obstacles that appear to each robot as
@@ -364,7 +364,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             u_applied = np.minimum(np.maximum(u, self._u_low), self._u_max)  # saturation (np.clip, fewer calls)
             saturated = (u_applied != u).any(axis=1)
         self._saturation_count += saturated
-        self._x = self.model.step(self._x, u_applied)  # eq. (30)
+        self._x = self.model.step(self._x, u_applied)  # eq. 30
         self._steps += 1
         self._t = self._steps * self.dt
         if self.record_trajectory:
@@ -540,7 +540,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         nb_idx, nb_dist = geo.nbrs.nb_idx, geo.nbrs.nb_dist
         nb_mask = nb_idx >= 0
         safe_nb = np.where(nb_mask, nb_idx, 0)
-        ob_idx, ob_mask = nearest_beta(geo.beta_dist, ko, sc.r_beta)  # eq. (21)
+        ob_idx, ob_mask = nearest_beta(geo.beta_dist, ko, sc.r_beta)  # eq. 21
         rows = np.arange(n)[:, None]
         beta_pts = geo.beta_points[rows, ob_idx] if self.n_obstacles else np.zeros((n, ko, 2))
         has_target = self._target is not None
@@ -584,7 +584,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         ob_feat = np.concatenate([rel_b, ((ob_dist - sc.d_beta) / d_beta)[..., None], ob_mask[..., None]], axis=-1)
         ob_feat = np.where(ob_mask[..., None], ob_feat, 0.0)
         if has_target:
-            look = rotate_to_body(lookahead_reference(q, self._target, sc.d_l) - q, heading)  # eq. (17)
+            look = rotate_to_body(lookahead_reference(q, self._target, sc.d_l) - q, heading)  # eq. 17
             tg_feat = np.column_stack([look, np.linalg.norm(self._target - q, axis=-1) / 100.0, np.ones(n)])
         else:
             tg_feat = np.zeros((n, TARGET_FEATURES))
@@ -610,7 +610,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             centroid_to_target = float("inf")  # not NaN: infos stay comparable
         return {
             "t": self._t,
-            "J_q": metrics.irregularity_of_distances(nbrs.pair_dist, sc.d),  # eq. (31)
+            "J_q": metrics.irregularity_of_distances(nbrs.pair_dist, sc.d),  # eq. 31
             "d_a": float(nbrs.swarm_min[0]),  # = metrics.min_distance(pair_dist)
             "d_o": float(self._summary.d_o[0]),  # the nearest beta-agent if it is detected (eq. 21)
             "n_edges": len(nbrs.pair_i) // 2,

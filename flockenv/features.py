@@ -220,7 +220,7 @@ def swarm_geometry(model: Dynamics, x: np.ndarray, n_agents: int, r_c: float, ma
     qs = q.reshape(-1, n_agents, 2)
     nbrs = _SEARCHES[search](qs, r_c, max_neighbours)
     with_target = target is not None
-    beta_points, beta_dist, look, target_dist = kernels.beta_and_target(  # eqs. (21)-(22), (17)
+    beta_points, beta_dist, look, target_dist = kernels.beta_and_target(  # eqs. 21-22, 17
         q, obstacles, target if with_target else _NO_TARGET, with_target, float(d_l))
     heading = model.heading(x)
     return Geometry(q=q, velocity=model.velocity(x), cos=np.cos(heading), sin=np.sin(heading), nbrs=nbrs,

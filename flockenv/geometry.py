@@ -18,7 +18,7 @@ def sigma_map(z: np.ndarray, epsilon: float) -> np.ndarray:
 
 
 def sigma_map_scalar(r: float | np.ndarray, epsilon: float) -> np.ndarray:
-    """sigma_eps of a vector of length ``r`` (eq. 8), e.g. sigma_eps(d) in eq. (9)."""
+    """sigma_eps of a vector of length ``r`` (eq. 8), e.g. sigma_eps(d) in eq. 9."""
     r = np.asarray(r, dtype=float)
     return (np.sqrt(1.0 + epsilon**2 * r * r) - 1.0) / epsilon
 
@@ -91,7 +91,7 @@ def beta_agents(q: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.nd
     The beta-agent is the point of the obstacle boundary closest to the agent,
     ``q_o + r_o (q - q_o) / |q - q_o|``. ``obstacles`` is (K, 3) rows ``(x, y, r)``.
     Returns the points (N, K, 2) and the centre-to-boundary distances (N, K), i.e.
-    ``|q_io|`` of eq. (21).
+    ``|q_io|`` of eq. 21.
     """
     q = np.asarray(q, dtype=float)
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
@@ -110,7 +110,7 @@ def beta_agents(q: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def lookahead_reference(q: np.ndarray, q_r: np.ndarray, d_l: float, return_distance: bool = False):
-    """Virtual position reference of eq. (17): q_r if within d_l, else d_l towards it.
+    """Virtual position reference of eq. 17: q_r if within d_l, else d_l towards it.
 
     With ``return_distance=True`` also returns ``|q_r - q|`` (...,).
     """

@@ -336,7 +336,7 @@ def reward_table(pair_i: np.ndarray, pair_j: np.ndarray, pair_dist: np.ndarray, 
     for e in range(pair_i.shape[0]):  # sums over neighbours, in edge order (as np.bincount adds them)
         i, j, dist = pair_i[e], pair_j[e], pair_dist[e]
         if w_lattice:
-            dev = (np.sqrt(1.0 + eps2 * (dist * dist)) - 1.0) / epsilon - sigma_d  # eqs. (8)-(9)
+            dev = (np.sqrt(1.0 + eps2 * (dist * dist)) - 1.0) / epsilon - sigma_d  # eqs. 8-9
             table[0, i] += dev * dev
         if w_alignment:
             d0, d1 = own[i, 0] - own[j, 0], own[i, 1] - own[j, 1]
@@ -352,7 +352,7 @@ def reward_table(pair_i: np.ndarray, pair_j: np.ndarray, pair_dist: np.ndarray, 
         if with_target:
             if w_goal:
                 rx, ry = look[m, 0] - q[m, 0], look[m, 1] - q[m, 1]
-                table[2, m] = -w_goal * (rx * rx + ry * ry)  # eq. (20), position part
+                table[2, m] = -w_goal * (rx * rx + ry * ry)  # eq. 20, position part
             if w_progress:
                 table[3, m] = w_progress * (target_dist_prev[m] - target_dist[m])
         if w_alignment:
@@ -362,7 +362,7 @@ def reward_table(pair_i: np.ndarray, pair_j: np.ndarray, pair_dist: np.ndarray, 
             bd = beta_dist[m, o]
             if bd < collision_radius:
                 collided[m] += 1
-            if w_obstacle and bd <= r_beta:  # detected obstacles only (eq. 21); eqs. (24), (26)
+            if w_obstacle and bd <= r_beta:  # detected obstacles only (eq. 21); eqs. 24, 26
                 short = max(sigma_d_beta - (np.sqrt(1.0 + eps2 * (bd * bd)) - 1.0) / epsilon, 0.0)
                 short_sum += short * short
         if w_obstacle and K:

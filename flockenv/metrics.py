@@ -4,7 +4,7 @@ Each per-time function takes positions ``q`` (N, 2) (or states (N, n) whose firs
 columns are the position); each ``*_series`` function takes a trajectory (T, N, n).
 The env's infos, the experiments and the tests all use these definitions:
 
-* ``J_q`` -- alpha-lattice irregularity, eq. (31): mean of (|q_ij| - d)^2 over the
+* ``J_q`` -- alpha-lattice irregularity, eq. 31: mean of (|q_ij| - d)^2 over the
   ordered pairs with centre distance < r_c (inf when there is no edge, like d_a).
 * ``d_a`` -- minimum centre-to-centre distance over neighbouring pairs (inf if none).
 * ``d_o`` -- minimum centre-to-boundary distance over agents and obstacles, counted
@@ -43,7 +43,7 @@ def edge_distances(q: np.ndarray, r_c: float) -> np.ndarray:
 
 
 def irregularity_of_distances(dist: np.ndarray, d: float) -> float:
-    """J_q of eq. (31) from the edge distances |q_ij|; inf when there is no edge (no lattice at all, as d_a
+    """J_q of eq. 31 from the edge distances |q_ij|; inf when there is no edge (no lattice at all, as d_a
     is inf without a pair: infos stay comparable, since NaN != NaN would break seed and equality checks)."""
     if not len(dist):
         return float("inf")
@@ -57,7 +57,7 @@ def min_distance(dist: np.ndarray) -> float:
 
 
 def lattice_irregularity(q: np.ndarray, d: float, r_c: float) -> float:
-    """J_q of eq. (31); inf when the proximity graph has no edge."""
+    """J_q of eq. 31; inf when the proximity graph has no edge."""
     return irregularity_of_distances(edge_distances(q, r_c), d)
 
 

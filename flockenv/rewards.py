@@ -16,19 +16,19 @@ class RewardConfig:
     """Weights of the reward terms (0 switches a term off)."""
 
     lattice: float = 1.0
-    """-w * mean over neighbours of (sigma_eps(q_ij) - sigma_eps(d))^2: alpha-lattice deviation, eqs. (9), (14.b-c)."""
+    """-w * mean over neighbours of (sigma_eps(q_ij) - sigma_eps(d))^2: alpha-lattice deviation, eqs. 9, 14.b-c."""
     isolation: float = 1.0
     """-w for an agent without any neighbour (the lattice term alone would reward leaving the swarm)."""
     goal: float = 0.1
-    """-w * |q_i^r - q_i|^2 with the look-ahead reference of eq. (17): goal tracking, eq. (20)."""
+    """-w * |q_i^r - q_i|^2 with the look-ahead reference of eq. 17: goal tracking, eq. 20."""
     progress: float = 1.0
     """+w * (decrease of the distance to the target during the step) [m]: shaping towards the gamma-agent."""
     alignment: float = 0.002
-    """-w * mean over neighbours of |(v, omega)_i - (v, omega)_j|^2: alignment, fourth term of eq. (15)."""
+    """-w * mean over neighbours of |(v, omega)_i - (v, omega)_j|^2: alignment, fourth term of eq. 15."""
     obstacle: float = 1.2
-    """-w * sum over detected obstacles of max(0, sigma_eps(d_beta) - sigma_eps(q_io))^2: eqs. (24), (26), (29)."""
+    """-w * sum over detected obstacles of max(0, sigma_eps(d_beta) - sigma_eps(q_io))^2: eqs. 24, 26, 29."""
     effort: float = 1.0
-    """-w * u^T diag(0.2, 0.1) u: input penalty, first term of eq. (15) (R of Sec. 4.1)."""
+    """-w * u^T diag(0.2, 0.1) u: input penalty, first term of eq. 15 (R of Sec. 4.1)."""
     collision: float = 10.0
     """-w per other robot or obstacle boundary closer than ``collision_radius``."""
     collision_radius: float = 1.0

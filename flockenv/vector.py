@@ -174,7 +174,7 @@ class BatchedFlockingEnv(VecEnv):
         self._target = self.scenario.target_array
         self._u_max = np.asarray(self.scenario.u_max, dtype=float)
         self._u_low = -self._u_max
-        self._sigma_d = float(sigma_map_scalar(self.scenario.d, self.scenario.epsilon))  # sigma_eps(d), eq. (9)
+        self._sigma_d = float(sigma_map_scalar(self.scenario.d, self.scenario.epsilon))  # sigma_eps(d), eq. 9
         self._sigma_d_beta = float(sigma_map_scalar(self.scenario.d_beta, self.scenario.epsilon))
         B, N, M = self.n_swarms, self.n_agents, self.num_envs
         per_block = max(1, int(block_rows) // N)  # swarms per block

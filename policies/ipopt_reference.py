@@ -21,7 +21,7 @@ class IpoptNLP:
 
         model, H = problem.model, problem.H
         if model.state_dim != 5:
-            raise ValueError("the IPOPT reference is written for the unicycle of eq. (30)")
+            raise ValueError("the IPOPT reference is written for the unicycle of eq. 30")
         V, W = int(n_neighbours), int(n_obstacles)
         self.V, self.W, self.H = V, W, H
         U = ca.SX.sym("U", H, 2)
@@ -36,7 +36,7 @@ class IpoptNLP:
         eps, w = problem.eps, problem.weights
         R, Qx, Qg = problem.R, problem.Qx, problem.Qg
 
-        def sigma(z):  # eq. (8)
+        def sigma(z):  # eq. 8
             return (ca.sqrt(1 + eps**2 * ca.sumsqr(z)) - 1) / eps
 
         cost, g, lbg, ubg = 0, [], [], []
@@ -45,7 +45,7 @@ class IpoptNLP:
         for ell in range(H):
             u = U[ell, :].T
             x_next = ca.vertcat(x[0] + dt * ca.cos(x[2]) * x[3], x[1] + dt * ca.sin(x[2]) * x[3],
-                                x[2] + dt * x[4], x[3] + dt * u[0] / M, x[4] + dt * u[1] / Iz)  # eq. (30)
+                                x[2] + dt * x[4], x[3] + dt * u[0] / M, x[4] + dt * u[1] / Iz)  # eq. 30
             xl = X[ell, :].T
             g.append(xl - x_next)  # (28.a)
             lbg += [0.0] * 5

@@ -236,14 +236,14 @@ class NLDMPF(FlockingPolicy):
                         nb_plan[r, c] = _shift(msg.payload, 1 + age)
             beta[r, :len(beta_lists[r])] = beta_lists[r]
             beta_mask[r, :len(beta_lists[r])] = True
-        # eq. (5): simulate the shifted plans from the neighbours' states
+        # eq. 5: simulate the shifted plans from the neighbours' states
         nb_pred = rollout(self.model, nb_x0, nb_plan) if V else np.zeros((B, 0, H, n))
         has_ref = np.array([bool(o["target_mask"][0]) for o in obs])
         x_ref = np.zeros((B, n))
         if has_ref.any():
             targets = np.stack([o["target"] for o in obs])
             q = self.model.position(states)
-            x_ref[:, :2] = np.where(has_ref[:, None], lookahead_reference(q, targets, self.d_l), 0.0)  # eq. (17)
+            x_ref[:, :2] = np.where(has_ref[:, None], lookahead_reference(q, targets, self.d_l), 0.0)  # eq. 17
         # the NLP is translation invariant: centre each agent's coordinates on its own position so that
         # the QP data are O(d), not O(|q|) (its absolute tolerances then mean the same everywhere)
         origin = self.model.position(states).copy()

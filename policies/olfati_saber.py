@@ -2,7 +2,7 @@
 
 The non-predictive row of Table 1 is Olfati-Saber's Algorithm 3 (flocking with obstacle
 avoidance and a static gamma-agent) applied to the *handle point*
-``h = q + L_h [cos psi, sin psi]`` of each robot of eq. (30). The handle point of a
+``h = q + L_h [cos psi, sin psi]`` of each robot of eq. 30. The handle point of a
 unicycle is feedback-linearisable (Lawton et al. 2003): its acceleration is an affine
 function of (F, tau) with an invertible decoupling matrix, so the flocking input u_i,
 a desired handle acceleration, is mapped to (F, tau) and then clipped to the input box
@@ -12,7 +12,7 @@ Equation numbers "OS (n)" refer to R. Olfati-Saber, "Flocking for multi-agent dy
 systems: algorithms and theory", IEEE TAC 51(3), 2006 (sigma-norm (8), its gradient (9),
 bump (10), adjacency (11), action function (15)); the beta-agent construction (Lemma 3),
 phi_beta, b_ik and the three-term protocol are cited as "OS Lemma 3" and "OS Algorithm 3".
-"eq. (n)" refers to the paper (Hastedt and Werner, "Nonlinear Distributed Model Predictive
+"eq. n" refers to the paper (Hastedt and Werner, "Nonlinear Distributed Model Predictive
 Flocking with Obstacle Avoidance") and "README" to the facts about the original runs
 (reference data README, section "Olfati-Saber baseline").
 
@@ -258,7 +258,7 @@ def handle_velocity(x: np.ndarray, length: float) -> np.ndarray:
 def linearising_input(x: np.ndarray, accel: np.ndarray, length: float, mass: float, inertia: float) -> np.ndarray:
     """(F, tau) that give the handle point the acceleration ``accel`` (Lawton et al. 2003), unclipped.
 
-    With e = [cos psi, sin psi], n = [-sin psi, cos psi] and the dynamics of eq. (30) in
+    With e = [cos psi, sin psi], n = [-sin psi, cos psi] and the dynamics of eq. 30 in
     continuous time (q' = v e, psi' = omega, v' = F/M, omega' = tau/I_z)::
 
         h''  = (F/M - L omega^2) e + (v omega + L tau/I_z) n

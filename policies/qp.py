@@ -10,7 +10,7 @@ quadratic (Remark 1), so the QP is
          -(Gb_lo . q_l + eb_lo) <= sb_lo                             (linearised 28.d)
          -u_max <= u_l <= u_max,  s-, s+, sb >= 0                    (16), (14.d), (28.e-f)
 
-in the decision vector z = (U, X, s-, s+, s_b) of eq. (27), where q_l are the first two
+in the decision vector z = (U, X, s-, s+, s_b) of eq. 27, where q_l are the first two
 entries of x_l, ``W = nu Q_x + Q_gamma`` and ``x^t`` the weighted mean of the neighbours'
 predicted states (alignment, eq. 15) and the reference (eq. 20). Optionally the state
 part of the objective carries the constraints' curvature (a Lagrangian Hessian,
@@ -376,14 +376,14 @@ def build_cvxpy_qp(layout: QPLayout, weights: QPWeights, u_max: np.ndarray, stat
                        + par["eb"][ell])
             cons.append(-delta_b <= sb[ell])  # linearised (28.d)
     w = weights
-    if full_hessian:  # 1/2 z' P z + p' z over z = (U, X, s-, s+, s_b) of eq. (27), P from BFGS
+    if full_hessian:  # 1/2 z' P z + p' z over z = (U, X, s-, s+, s_b) of eq. 27, P from BFGS
         parts = [U, X] + [v for v in (sm, sp, sb) if v is not None]
         z = cp.hstack([cp.reshape(v, (v.size,), order="C") for v in parts])
         par["F_full"] = cp.Parameter((layout.n_var, layout.n_var), name="F_full")
         par["p"] = cp.Parameter(layout.n_var, name="p")
         problem = cp.Problem(cp.Minimize(cp.sum_squares(par["F_full"] @ z) + par["p"] @ z), cons)
         return problem, {"U": U, "X": X, "s_minus": sm, "s_plus": sp, "s_beta": sb}, par
-    cost = cp.sum(cp.multiply(np.broadcast_to(w.R, (H, m)), cp.square(U)))  # ||U||_R^2, eq. (15)
+    cost = cp.sum(cp.multiply(np.broadcast_to(w.R, (H, m)), cp.square(U)))  # ||U||_R^2, eq. 15
     if state_hessian:
         par["F"] = [cp.Parameter((n, n), name=f"F{ell}") for ell in range(H)]
         par["m"] = cp.Parameter((H, n), name="m")
@@ -392,9 +392,9 @@ def build_cvxpy_qp(layout: QPLayout, weights: QPWeights, u_max: np.ndarray, stat
         # sum_j ||X - Xhat_j||^2_Qx + ||X - X^r||^2_Qgamma = ||X - x_target||^2_W + const (eqs. 15, 20)
         cost += cp.sum(cp.multiply(np.broadcast_to(w.W, (H, n)), cp.square(X - par["x_target"])))
     if V:
-        cost += w.q_rep * cp.sum_squares(sm) + w.q_attr * cp.sum_squares(sp)  # eq. (15)
+        cost += w.q_rep * cp.sum_squares(sm) + w.q_attr * cp.sum_squares(sp)  # eq. 15
     if W:
-        cost += w.q_obs * cp.sum_squares(sb)  # eq. (29)
+        cost += w.q_obs * cp.sum_squares(sb)  # eq. 29
     problem = cp.Problem(cp.Minimize(cost), cons)
     variables = {"U": U, "X": X, "s_minus": sm, "s_plus": sp, "s_beta": sb}
     return problem, variables, par

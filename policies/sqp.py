@@ -87,7 +87,7 @@ class LocalProblems:
 
 @dataclass
 class Iterate:
-    """Z = (U, X, s-, s+, s_b) of eq. (27) for a batch, padded as :class:`LocalProblems`."""
+    """Z = (U, X, s-, s+, s_b) of eq. 27 for a batch, padded as :class:`LocalProblems`."""
 
     U: np.ndarray  # (B, H, m)
     X: np.ndarray  # (B, H, n)
@@ -205,8 +205,8 @@ class NLDMPFProblem:
         if self.H < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.eps = float(epsilon)
-        self.sigma_d = float(sigma_map_scalar(d, epsilon))  # sigma_eps(d) in eq. (9)
-        self.sigma_d_beta = float(sigma_map_scalar(d_beta, epsilon))  # eq. (24)
+        self.sigma_d = float(sigma_map_scalar(d, epsilon))  # sigma_eps(d) in eq. 9
+        self.sigma_d_beta = float(sigma_map_scalar(d_beta, epsilon))  # eq. 24
         n, m = model.state_dim, model.input_dim
         self.R = np.asarray(weights.input_weight, dtype=float)
         self.Qx = np.asarray(weights.align_weight, dtype=float)
@@ -285,12 +285,12 @@ class NLDMPFProblem:
                        g.s_beta - duals["beta"] * bm)
 
     def deviations(self, probs: LocalProblems, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Delta (B, H, V) of eq. (10) and Delta^beta (B, H, W) of eq. (25), zero where padded."""
+        """Delta (B, H, V) of eq. 10 and Delta^beta (B, H, W) of eq. 25, zero where padded."""
         q = X[..., :2]
         z = np.swapaxes(probs.nb_pred[..., :2], 1, 2) - q[:, :, None]  # q_ij = q_j - q_i (eq. 7)
-        delta = (sigma_map(z, self.eps) - self.sigma_d) * probs.nb_mask[:, None]  # eq. (9)
+        delta = (sigma_map(z, self.eps) - self.sigma_d) * probs.nb_mask[:, None]  # eq. 9
         zb = probs.beta[:, None] - q[:, :, None]  # q_io
-        delta_b = (sigma_map(zb, self.eps) - self.sigma_d_beta) * probs.beta_mask[:, None]  # eq. (24)
+        delta_b = (sigma_map(zb, self.eps) - self.sigma_d_beta) * probs.beta_mask[:, None]  # eq. 24
         return delta, delta_b
 
     def constraint_residuals(self, probs: LocalProblems, it: Iterate) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Dynamics of eq. (30) (heading typo fixed: psi+ = psi + T omega) and the double integrator."""
+"""Dynamics of eq. 30 (heading typo fixed: psi+ = psi + T omega) and the double integrator."""
 
 import math
 

@@ -74,7 +74,7 @@ def test_beta_agents_and_lookahead_match_their_formulas():
     np.testing.assert_allclose(tdist, np.linalg.norm(target - q, axis=1), rtol=1e-14)
     near = tdist <= 10.0
     assert near.any() and (~near).any()
-    np.testing.assert_array_equal(ref[near], np.broadcast_to(target, q.shape)[near])  # eq. (17)
+    np.testing.assert_array_equal(ref[near], np.broadcast_to(target, q.shape)[near])  # eq. 17
     np.testing.assert_allclose(np.linalg.norm(ref[~near] - q[~near], axis=1), 10.0)
 
 
@@ -115,7 +115,7 @@ def test_reward_terms_match_their_formulas():
     _, rewards, _, _, infos = env.step(actions)
     sc, x, w = env.scenario, env.states, env.reward_config
     q, eps = x[:, :2], sc.epsilon
-    sigma = lambda r: (np.sqrt(1 + eps**2 * r**2) - 1) / eps  # noqa: E731 - eq. (8)
+    sigma = lambda r: (np.sqrt(1 + eps**2 * r**2) - 1) / eps  # noqa: E731 - eq. 8
     for a, agent in enumerate(env.possible_agents):
         terms = {name[len("reward_"):]: value for name, value in infos[agent].items() if name.startswith("reward_")}
         dist = np.linalg.norm(q - q[a], axis=1)

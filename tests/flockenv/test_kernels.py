@@ -158,7 +158,7 @@ def test_reward_table_matches_the_numpy_formulas():
     target = np.array([30.0, 0.0])
     _, bdist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
     prev = tdist + rng.normal(size=n)
-    eps, sigma = 0.1, lambda r: (np.sqrt(1 + 0.1**2 * r**2) - 1) / 0.1  # noqa: E731 - eq. (8)
+    eps, sigma = 0.1, lambda r: (np.sqrt(1 + 0.1**2 * r**2) - 1) / 0.1  # noqa: E731 - eq. 8
     w = RewardConfig(collision_radius=3.0)
     weights = np.array([getattr(w, name) for name in TERM_NAMES])
     table, collided = kernels.reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, True, tdist, prev,

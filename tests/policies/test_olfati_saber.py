@@ -126,7 +126,7 @@ def test_from_paper_matches_json():
 
 
 def _f(x, u, M=1.0, Iz=0.25):
-    """Continuous-time eq. (30): q' = v e, psi' = omega, v' = F/M, omega' = tau/I_z."""
+    """Continuous-time eq. 30: q' = v e, psi' = omega, v' = F/M, omega' = tau/I_z."""
     return np.array([x[3] * math.cos(x[2]), x[3] * math.sin(x[2]), x[4], u[0] / M, u[1] / Iz])
 
 
