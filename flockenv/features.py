@@ -233,7 +233,7 @@ _SEARCHES = {"dense": dense_neighbours, "grid": grid_neighbours, "kdtree": kdtre
 
 def choose_neighbour_search(n_agents: int, choice: str = "auto") -> str:
     """The neighbour search for swarms of ``n_agents``: ``choice`` itself, or for ``"auto"`` all pairs up to
-    :data:`DENSE_MAX_AGENTS` robots and the grid above (both measured the faster there, experiments/benchmark.py)."""
+    :data:`DENSE_MAX_AGENTS` robots and the grid above (both measured the faster there, experiments/benchmark)."""
     if choice == "auto":
         return "dense" if n_agents <= DENSE_MAX_AGENTS else "grid"
     if choice not in NEIGHBOUR_SEARCHES:

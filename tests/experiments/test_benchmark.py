@@ -1,4 +1,4 @@
-"""experiments/benchmark.py: its sections run on tiny settings, its worker protocol, MPE2's module lookup."""
+"""experiments/benchmark: its sections run on tiny settings, its worker protocol, MPE2's module lookup."""
 
 import os
 import sys

@@ -1,0 +1,5 @@
+"""``python -m experiments.benchmark``: see :mod:`experiments.benchmark`."""
+
+from experiments.benchmark.cli import main
+
+main()

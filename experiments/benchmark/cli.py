@@ -1,0 +1,76 @@
+"""``python -m experiments.benchmark SECTION``: options, running the sections, writing the results."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from experiments.benchmark import compare, env, nldmpf, vector  # noqa: F401 - importing registers the sections
+from experiments.benchmark.common import SECTIONS, machine_info, write_results
+from experiments.benchmark.others import worker_loop
+
+ORDER = ("env", "nldmpf", "vector", "scale", "compare")
+"""The order of ``all`` (and of ``--help``); sections registered elsewhere follow."""
+
+
+def section_names() -> list[str]:
+    return [n for n in ORDER if n in SECTIONS] + [n for n in SECTIONS if n not in ORDER]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description="Speed benchmarks of the project, one section per component.",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("section", choices=[*section_names(), "all"], help="what to benchmark")
+    parser.add_argument("--out", type=Path, default=Path("results/benchmark"),
+                        help="folder of benchmark.json (default: results/benchmark)")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats per measurement; the median is reported")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[10, 20, 100, 1000], help="swarm sizes N (env)")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="timed steps per repeat (env; default: scaled with N, 20..300)")
+    parser.add_argument("--scenario", default="obstacles", help="scenario of the env section")
+    parser.add_argument("--n-sqp", type=int, nargs="+", default=[1, 3, 10], help="N_SQP values (nldmpf)")
+    parser.add_argument("--solver", default="both", choices=["exact", "original", "both"],
+                        help="NLDMPF solver mode(s) (nldmpf)")
+    parser.add_argument("--nldmpf-steps", type=int, default=1000,
+                        help="control steps of the obstacle run (nldmpf; 1000 = the paper's 300 s)")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096],
+                        help="numbers of swarms B (vector)")
+    parser.add_argument("--robots-per-swarm", type=int, default=8, help="robots per swarm (vector, compare)")
+    parser.add_argument("--scale-sizes", type=int, nargs="+", default=[8, 20, 100, 1000], help="swarm sizes N (scale)")
+    parser.add_argument("--vmas-batch-sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096, 8192],
+                        help="batch sizes B of the VMAS comparison (compare)")
+    parser.add_argument("--min-time", type=float, default=0.5,
+                        help="seconds per timed repeat (vector, scale, compare)")
+    parser.add_argument("--python", default=None,
+                        help="interpreter that has mpe2 and vmas, run as a worker process (compare; default: this one)")
+    parser.add_argument("--torch-threads", type=int, nargs="+", default=[1, 0],
+                        help="torch thread counts to time VMAS with; its best counts (compare; 0 = torch's default)")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--worker"]:  # serving the compare section from another interpreter
+        worker_loop()
+        return {}
+    args = parse_args(argv)
+    names = section_names() if args.section == "all" else [args.section]
+    results = {}
+    for name in names:
+        print(f"[{name}]", file=sys.stderr, flush=True)
+        result = SECTIONS[name](args)
+        result = {"machine": machine_info(), **result}
+        results[name] = result
+        print(f"\n== {name} ==\n{result.get('table', '')}\n")
+    path = write_results(args.out, results)
+    print(f"wrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""The ``nldmpf`` section: NLDMPF cost per agent-step against the original's, and IPOPT on the same NLPs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from experiments.benchmark.common import format_table, section
+
+PAPER_S_PER_AGENT_STEP = {1: 0.057, 3: 0.109, 10: 0.279, 100: 0.527}
+"""The original MATLAB implementation's average time per agent and step [s] (reference notes)."""
+
+
+def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "exact",
+                startup: str = "original") -> tuple[dict[str, Any], list]:
+    """Run NLDMPF on the paper's obstacle scenario; per-step wall times and (optionally) captured NLPs."""
+    import flockenv
+    from policies import NLDMPF
+
+    policy = NLDMPF.from_paper("obstacles", n_sqp=n_sqp, solver=solver, startup=startup)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps,
+                                **policy.env_kwargs)
+    obs, _ = env.reset(seed=0)
+    policy.reset(env)
+    captured = []
+    solve = policy.problem.solve
+
+    def recording_solve(probs, start, settings):
+        if capture_every and policy.k % capture_every == 0:
+            captured.append((probs, start))
+        return solve(probs, start, settings)
+
+    policy.problem.solve = recording_solve
+    times = []
+    while env.agents:
+        t0 = time.perf_counter()
+        actions = policy.act(obs)
+        times.append(time.perf_counter() - t0)
+        obs, *_ = env.step(actions)
+    n = env.scenario.n_agents
+    stats = policy.stats()
+    times = np.asarray(times)
+    row = {"solver": solver, "n_sqp": n_sqp, "steps": steps, "n_agents": n,
+           "ms_per_agent_step": 1e3 * float(np.median(times)) / n,
+           "mean_ms_per_agent_step": 1e3 * float(times.mean()) / n,
+           "ms_per_control_step": 1e3 * float(np.median(times)),
+           "mean_sqp_iterations": stats["mean_sqp_iterations"], "qp_failures": stats["qp_failures"],
+           "paper_ms_per_agent_step": 1e3 * PAPER_S_PER_AGENT_STEP[n_sqp]}
+    row["speedup_vs_paper"] = row["paper_ms_per_agent_step"] / row["ms_per_agent_step"]
+    return row, captured
+
+
+def time_ipopt(captured: list, n_sqp: int = 10, max_problems: int = 60) -> dict[str, Any]:
+    """IPOPT (CasADi) solving the same per-agent NLPs to convergence, against our SQP on them."""
+    import flockenv
+    from policies import NLDMPFConfig
+    from policies.ipopt_reference import IpoptNLP
+    from policies.sqp import NLDMPFProblem, SQPSettings
+
+    cfg = NLDMPFConfig.from_paper("obstacles", n_sqp=n_sqp)
+    model = flockenv.parallel_env(scenario="obstacles").model
+    problem = NLDMPFProblem(model, cfg.horizon, cfg.epsilon, cfg.d, cfg.d_beta, cfg.weights)
+    solvers: dict[tuple[int, int], IpoptNLP] = {}
+    settings = SQPSettings(n_sqp=n_sqp, tol=cfg.sqp.tol)
+    ipopt_s, sqp_s, gaps = [], [], []
+    count = 0
+    for probs, start in captured:
+        for b in range(len(probs.x0)):
+            if count >= max_problems:
+                break
+            one, s1 = probs.subset(np.array([b])), _subset_iterate(start, b)
+            V, W = int(one.n_neighbours[0]), int(one.n_obstacles[0])
+            one = _compact(one, V, W)
+            s1 = _compact_iterate(s1, V, W)
+            key = (V, W)
+            if key not in solvers:  # compile once per shape, and warm both solvers' caches up
+                solvers[key] = IpoptNLP(problem, V, W, tol=1e-8)
+                solvers[key].solve(one, 0, s1)
+                problem.solve(one, s1, settings)
+            t0 = time.perf_counter()
+            U_ip, _, stats = solvers[key].solve(one, 0, s1)
+            ipopt_s.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            result = problem.solve(one, s1, settings)
+            sqp_s.append(time.perf_counter() - t0)
+            gaps.append(float(np.max(np.abs(result.iterate.U[0, 0] - U_ip[0]))))
+            count += 1
+    ipopt_ms, sqp_ms = 1e3 * float(np.median(ipopt_s)), 1e3 * float(np.median(sqp_s))
+    return {"problems": count, "ipopt_ms_per_agent_step": ipopt_ms, "sqp_ms_per_agent_step": sqp_ms,
+            "ipopt_over_sqp": ipopt_ms / sqp_ms, "median_first_input_gap": float(np.median(gaps)),
+            "max_first_input_gap": float(np.max(gaps))}
+
+
+def _subset_iterate(it, b: int):
+    from policies.sqp import Iterate
+
+    return Iterate(*(x[b:b + 1] for x in it.arrays()))
+
+
+def _compact(probs, V: int, W: int):
+    from policies.sqp import LocalProblems
+
+    return LocalProblems(probs.x0, probs.nb_pred[:, :V], probs.nb_mask[:, :V], probs.beta[:, :W],
+                         probs.beta_mask[:, :W], probs.x_ref, probs.has_ref)
+
+
+def _compact_iterate(it, V: int, W: int):
+    from policies.sqp import Iterate
+
+    return Iterate(it.U, it.X, it.s_minus[..., :V], it.s_plus[..., :V], it.s_beta[..., :W])
+
+
+@section("nldmpf")
+def bench_nldmpf(args: argparse.Namespace) -> dict[str, Any]:
+    """Wall time per agent-step and per 20-robot control step of NLDMPF on the obstacle run."""
+    rows, captured = [], []
+    from policies.nldmpf import SOLVERS
+
+    for solver in (SOLVERS if args.solver == "both" else [args.solver]):
+        for n_sqp in args.n_sqp:
+            capture = 50 if n_sqp == 10 and solver == "exact" else 0
+            row, cap = time_nldmpf(n_sqp, args.nldmpf_steps, capture_every=capture, solver=solver)
+            captured += cap
+            rows.append(row)
+            print(f"  {solver} N_SQP={n_sqp}: {row['ms_per_agent_step']:.2f} ms per agent-step", file=sys.stderr,
+                  flush=True)
+    table = format_table(rows, [("solver", "solver", "s"), ("n_sqp", "N_SQP", "d"),
+                                ("ms_per_agent_step", "ms/agent-step", ".2f"),
+                                ("mean_ms_per_agent_step", "mean", ".2f"),
+                                ("ms_per_control_step", "ms/20-robot step", ".1f"),
+                                ("mean_sqp_iterations", "SQP iters", ".2f"),
+                                ("paper_ms_per_agent_step", "paper ms", ".0f"),
+                                ("speedup_vs_paper", "x paper", ".0f")])
+    result: dict[str, Any] = {"rows": rows, "table": table}
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        result["ipopt"] = "casadi not installed (pip install -e '.[test]')"
+        return result
+    if captured:
+        ip = time_ipopt(captured)
+        result["ipopt"] = ip
+        result["table"] += (f"\nIPOPT (CasADi) on the same per-agent NLPs ({ip['problems']} problems, to 1e-8): "
+                            f"{ip['ipopt_ms_per_agent_step']:.2f} ms vs SQP {ip['sqp_ms_per_agent_step']:.2f} ms "
+                            f"per agent-step -> IPOPT/SQP = {ip['ipopt_over_sqp']:.1f}x; first-input gap median "
+                            f"{ip['median_first_input_gap']:.1e}, max {ip['max_first_input_gap']:.1e}")
+    return result
