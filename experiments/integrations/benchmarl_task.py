@@ -37,7 +37,8 @@ DEFAULT_CONFIG: dict[str, Any] = {"n_agents": 4, "max_steps": 100, "initial_stat
 
 def _make_env(config: dict[str, Any], seed: int | None, device: Any) -> EnvBase:
     """The TorchRL env of one flockenv instance (a module-level function: picklable for parallel collection)."""
-    return PettingZooWrapper(flockenv.parallel_env(**config), return_state=True, seed=seed, device=device)
+    env = flockenv.parallel_env(**{"record_trajectory": False, **config})  # no log: constant memory
+    return PettingZooWrapper(env, return_state=True, seed=seed, device=device)
 
 
 class FlockingClass(TaskClass):

@@ -44,7 +44,7 @@ STAT_KEYS = ("iteration", "env_steps_sampled", "agent_steps_sampled", "episodes"
 
 def make_env(env_config: dict[str, Any]) -> ParallelPettingZooEnv:
     """The RLlib multi-agent env: ``flockenv.parallel_env(**env_config)`` in ``ParallelPettingZooEnv``."""
-    return ParallelPettingZooEnv(flockenv.parallel_env(**env_config))
+    return ParallelPettingZooEnv(flockenv.parallel_env(**{"record_trajectory": False, **env_config}))  # no log
 
 
 def _number(value: Any) -> float:

@@ -42,7 +42,7 @@ GROUP = "robot"  # PettingZooWrapper groups "robot_0", "robot_1", ... into one g
 
 def make_env(seed: int = 0, **env_kwargs: Any) -> TransformedEnv:
     """``flockenv.parallel_env(**env_kwargs)`` as a TorchRL env, with each robot's episode return summed."""
-    env = PettingZooWrapper(flockenv.parallel_env(**env_kwargs), seed=seed)
+    env = PettingZooWrapper(flockenv.parallel_env(**{"record_trajectory": False, **env_kwargs}), seed=seed)  # no log
     assert list(env.group_map) == [GROUP], env.group_map
     return TransformedEnv(env, RewardSum(in_keys=[env.reward_key], out_keys=[(GROUP, "episode_reward")]))
 
