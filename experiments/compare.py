@@ -275,7 +275,7 @@ def _as_float(v: Any) -> float:
     return float("nan") if v is None else float(v)
 
 
-def main(argv: list[str] | None = None) -> Path:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Reproduce Table 1 and Figs. 3-4 of the paper.")
     parser.add_argument("--policies", nargs="+", default=["nldmpf", "olfati-saber"],
                         help="nldmpf, nldmpf-original, olfati-saber and/or paths of saved learned policies (.zip)")
@@ -309,30 +309,29 @@ def main(argv: list[str] | None = None) -> Path:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
             parser.error("--animate writes an MP4 and needs imageio-ffmpeg: pip install -e '.[animation]'")
-    duration = QUICK_DURATION if args.quick and args.duration is None else args.duration
-    specs = expand_specs(args.policies, args.solver)
-    out = output_dir(args.out, args.force)
-    progress = not args.no_progress
+    return args
 
-    if args.seeds > 0 or args.perturb is not None:
-        n_runs = args.seeds if args.seeds > 0 else args.perturb_seeds
-        rows = monte_carlo(specs, args.scenario, n_runs, duration, args.transient_skip, out, progress, args.perturb)
-        stem = "montecarlo" if args.perturb is None else "perturbed"
-        write_json(out / f"{stem}.json", rows)
-        write_csv(out / f"{stem}.csv", rows)
-        what = (f"{n_runs} random initial states" if args.perturb is None else
-                f"{n_runs} starts: the paper's initial positions + N(0, {args.perturb:g}^2) m")
-        print(f"\nMonte Carlo over {what} ({args.scenario}):")
-        print(f"{'policy':<18}{'metric':<14}{'mean':>10}{'std':>10}{'min':>10}{'max':>10}{'95% CI':>24}")
-        for r in rows:
-            ci = f"[{format_value(r['ci95_low'])}, {format_value(r['ci95_high'])}]"
-            print(f"{r['policy']:<18}{r['metric']:<14}{format_value(r['mean']):>10}{format_value(r['std']):>10}"
-                  f"{format_value(r['min']):>10}{format_value(r['max']):>10}{ci:>24}")
-        print(f"\nresults written to {out.resolve()}")
-        return out
 
-    runs = run_policies(specs, args.scenario, args.initial_states, duration, args.transient_skip,
-                        args.seed, progress)
+def run_study(args: argparse.Namespace, specs: list[str], duration: float | None, out: Path, progress: bool) -> None:
+    """``--seeds`` (Monte Carlo over random starts) or ``--perturb`` (perturbed paper starts): files and a table."""
+    n_runs = args.seeds if args.seeds > 0 else args.perturb_seeds
+    rows = monte_carlo(specs, args.scenario, n_runs, duration, args.transient_skip, out, progress, args.perturb)
+    stem = "montecarlo" if args.perturb is None else "perturbed"
+    write_json(out / f"{stem}.json", rows)
+    write_csv(out / f"{stem}.csv", rows)
+    what = (f"{n_runs} random initial states" if args.perturb is None else
+            f"{n_runs} starts: the paper's initial positions + N(0, {args.perturb:g}^2) m")
+    print(f"\nMonte Carlo over {what} ({args.scenario}):")
+    print(f"{'policy':<18}{'metric':<14}{'mean':>10}{'std':>10}{'min':>10}{'max':>10}{'95% CI':>24}")
+    for r in rows:
+        ci = f"[{format_value(r['ci95_low'])}, {format_value(r['ci95_high'])}]"
+        print(f"{r['policy']:<18}{r['metric']:<14}{format_value(r['mean']):>10}{format_value(r['std']):>10}"
+              f"{format_value(r['min']):>10}{format_value(r['max']):>10}{ci:>24}")
+
+
+def write_comparison(args: argparse.Namespace, runs: list[tuple[str, EpisodeRecord, Any]], out: Path,
+                     progress: bool) -> list[dict[str, Any]]:
+    """Table 1's rows, diagnostics, trajectories, Figs. 3-4 (and the animations) of one comparison run."""
     rows = [table_row(name, record) for name, record, _ in runs]
     write_json(out / "summary.json", rows)
     write_csv(out / "table.csv", rows)
@@ -352,6 +351,22 @@ def main(argv: list[str] | None = None) -> Path:
         for name, kwargs in (("animation.mp4", {}), ("animation.gif", {"fps": 10.0, "speedup": 20.0, "panel_px": 320})):
             result = write_animation(clips, out / name, progress=progress, **kwargs)
             print(f"{name}: {result.frames} frames in {result.seconds:.1f} s")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = parse_args(argv)
+    duration = QUICK_DURATION if args.quick and args.duration is None else args.duration
+    specs = expand_specs(args.policies, args.solver)
+    out = output_dir(args.out, args.force)
+    progress = not args.no_progress
+    if args.seeds > 0 or args.perturb is not None:
+        run_study(args, specs, duration, out, progress)
+        print(f"\nresults written to {out.resolve()}")
+        return out
+    runs = run_policies(specs, args.scenario, args.initial_states, duration, args.transient_skip,
+                        args.seed, progress)
+    rows = write_comparison(args, runs, out, progress)
     with_paper = args.scenario == "obstacles" and args.initial_states == "paper" and duration is None
     print(f"\nTable 1 ({args.scenario}, initial states: {args.initial_states}, min_d_a skips the first "
           f"{args.transient_skip:g} s):")
@@ -364,7 +379,6 @@ def main(argv: list[str] | None = None) -> Path:
                   f"{stats['fallbacks']} fallbacks")
     print(f"\nresults written to {out.resolve()}")
     return out
-
 
 if __name__ == "__main__":
     main()
