@@ -445,31 +445,15 @@ class NLDMPFProblem:
                     failed[b] = True
                     active[b] = False
                     continue
-                U, X, sm, sp, sb = qp.layout.split(z)
-                step.U[b] = U - it.U[b]
-                step.X[b] = X - it.X[b]
-                step.s_minus[b, :, :nv[b]] = sm - it.s_minus[b, :, :nv[b]]
-                step.s_plus[b, :, :nv[b]] = sp - it.s_plus[b, :, :nv[b]]
-                step.s_beta[b, :, :nw[b]] = sb - it.s_beta[b, :, :nw[b]]
-                lay = qp.layout
-                n_nl = lay.n_eq + lay.n_nonlinear_ineq
-                lam[b] = np.max(np.abs(dual[:n_nl]), initial=0.0)
-                if duals is not None:
-                    hv = self.H * lay.V
-                    duals["dyn"][b] = dual[:lay.n_eq].reshape(self.H, -1)
-                    duals["plus"][b, :, :lay.V] = dual[lay.n_eq:lay.n_eq + hv].reshape(self.H, lay.V)
-                    duals["minus"][b, :, :lay.V] = dual[lay.n_eq + hv:lay.n_eq + 2 * hv].reshape(self.H, lay.V)
-                    duals["beta"][b, :, :lay.W] = dual[lay.n_eq + 2 * hv:n_nl].reshape(self.H, lay.W)
+                lam[b] = self._record_qp_solution(b, qp.layout, z, dual, it, step, duals)
             # step size on (U, X): the slacks follow from X (s = max(0, +-Delta)) and an inactive
             # slack is only determined to about sqrt(QP tolerance), a floor of ~1e-6
             norm = np.maximum(np.abs(step.U).max(axis=(1, 2)), np.abs(step.X).max(axis=(1, 2)))
             norms.append(norm)
             if settings.line_search and active.any():
-                if settings.merit == "powell":
-                    if penalties is None:
-                        penalties = self.initial_penalties(probs, it, lin)
-                    penalties = {k: np.maximum(np.abs(duals[k]), 0.5 * (r + np.abs(duals[k])))
-                                 for k, r in penalties.items()}
+                if settings.merit == "powell":  # Han-Powell weights r_i = max(|l_i|, (r_i + |l_i|) / 2)
+                    penalties = {k: np.maximum(np.abs(duals[k]), 0.5 * (r + np.abs(duals[k]))) for k, r in
+                                 (self.initial_penalties(probs, it, lin) if penalties is None else penalties).items()}
                 else:
                     mu = np.maximum(mu, 1.1 * lam + 1e-6)
                 alpha, current = self._armijo(probs, it, step, active, settings, current, mu, penalties)
@@ -482,6 +466,26 @@ class NLDMPFProblem:
                 converged |= done
                 active &= ~done
         return SQPResult(it, iterations, converged, failed, qp_failures, norms)
+
+    def _record_qp_solution(self, b: int, lay: QPLayout, z: np.ndarray, dual: np.ndarray, it: Iterate, step: Iterate,
+                            duals: dict[str, np.ndarray] | None) -> float:
+        """Agent ``b``'s QP solution ``z`` as the step from ``it`` (into ``step``), its multipliers of the
+        dynamics and the nonlinear inequalities (into ``duals``, when kept); returns their largest magnitude."""
+        U, X, sm, sp, sb = lay.split(z)
+        nv, nw = lay.V, lay.W
+        step.U[b] = U - it.U[b]
+        step.X[b] = X - it.X[b]
+        step.s_minus[b, :, :nv] = sm - it.s_minus[b, :, :nv]
+        step.s_plus[b, :, :nv] = sp - it.s_plus[b, :, :nv]
+        step.s_beta[b, :, :nw] = sb - it.s_beta[b, :, :nw]
+        n_nl = lay.n_eq + lay.n_nonlinear_ineq
+        if duals is not None:
+            hv = self.H * nv
+            duals["dyn"][b] = dual[:lay.n_eq].reshape(self.H, -1)
+            duals["plus"][b, :, :nv] = dual[lay.n_eq:lay.n_eq + hv].reshape(self.H, nv)
+            duals["minus"][b, :, :nv] = dual[lay.n_eq + hv:lay.n_eq + 2 * hv].reshape(self.H, nv)
+            duals["beta"][b, :, :nw] = dual[lay.n_eq + 2 * hv:n_nl].reshape(self.H, nw)
+        return float(np.max(np.abs(dual[:n_nl]), initial=0.0))
 
     def _update_hessians(self, hessians: dict[int, np.ndarray], probs: LocalProblems,
                          previous: tuple[Iterate, dict], current: tuple[Iterate, dict], duals: dict[str, np.ndarray],
