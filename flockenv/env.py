@@ -182,8 +182,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
             if max_steps is not None and max_steps != max_cycles:
                 raise ValueError(f"max_cycles={max_cycles!r} is an alias of max_steps={max_steps!r}; give one of them")
             max_steps = max_cycles
-        if isinstance(n_agents, bool) or not (n_agents is None or isinstance(n_agents, numbers.Integral)):
-            raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
         overrides = dict(options)
         if n_agents is not None:
             overrides["n_agents"] = n_agents
@@ -432,8 +430,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         """Table 1's metrics of the episode so far, kept online (:class:`flockenv.metrics.RunningSummary`:
         the values :func:`flockenv.metrics.episode_summary` gives for :meth:`trajectory`, with or without the log)."""
         self._check_reset("episode_summary")
-        j_q = metrics.irregularity_of_distances(self._geo.nbrs.pair_dist, self.scenario.d)
-        values = self._summary.summary_one(self._steps, j_q)
+        values = self._summary.summary_one(self._steps, self._j_q())
         return metrics.EpisodeSummary(*values, transient_skip=self.transient_skip)
 
     def check_action(self, agent: str, action: Any) -> np.ndarray:
@@ -462,6 +459,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
         d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else math.inf
         self._summary.add_one(self._steps, float(self._geo.nbrs.swarm_min[0]),
                               d_o if d_o <= self.scenario.r_beta else math.inf)
+
+    def _j_q(self) -> float:
+        """J_q (eq. 31) of the current states."""
+        return metrics.irregularity_of_distances(self._geo.nbrs.pair_dist, self.scenario.d)
 
     def _check_reset(self, name: str) -> None:
         if self._geo is None:
@@ -600,7 +601,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     def _swarm_infos(self) -> dict[str, Any]:
         """The swarm metrics of the current states (every agent's info holds them)."""
-        sc, geo = self.scenario, self._geo
+        geo = self._geo
         nbrs = geo.nbrs
         if self._target is not None:
             cx, cy = (np.add.reduce(geo.q, axis=0) / len(geo.q)).tolist()
@@ -610,7 +611,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             centroid_to_target = float("inf")  # not NaN: infos stay comparable
         return {
             "t": self._t,
-            "J_q": metrics.irregularity_of_distances(nbrs.pair_dist, sc.d),  # eq. 31
+            "J_q": self._j_q(),
             "d_a": float(nbrs.swarm_min[0]),  # = metrics.min_distance(pair_dist)
             "d_o": float(self._summary.d_o[0]),  # the nearest beta-agent if it is detected (eq. 21)
             "n_edges": len(nbrs.pair_i) // 2,
@@ -626,7 +627,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         if self.info_mode == "minimal":
             if not last:
                 return {agent: {} for agent in self.agents}
-            summary = self._summary_infos(self._swarm_infos()["J_q"])
+            summary = self._summary_infos(self._j_q())
             return {agent: dict(summary) for agent in self.agents}
         swarm = self._swarm_infos()
         swarm.update(self._summary_infos(swarm["J_q"]))

@@ -436,7 +436,7 @@ class BatchedFlockingEnv(VecEnv):
         swarm = self.swarm_metrics()
         columns = {key: np.asarray(value, dtype=float if key != "n_edges" else np.int64).tolist()
                    for key, value in swarm.items()}
-        summaries = self.episode_summaries()
+        summaries = [s.as_dict() for s in self._stats.summaries(np.arange(B), self.steps, swarm["J_q"])]
         per_swarm = [{**{key: columns[key][b] for key in SWARM_METRICS},
                       **{key: summaries[b][key[len("summary_"):]] for key in SUMMARY_INFO_KEYS}} for b in range(B)]
         degree = np.concatenate([geo.nbrs.degree for geo in self._block_geos]).tolist()

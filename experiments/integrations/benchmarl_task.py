@@ -65,19 +65,17 @@ class FlockingClass(TaskClass):
         return env.group_map
 
     def observation_spec(self, env: EnvBase) -> Composite:
-        spec = env.observation_spec.clone()
-        for group in self.group_map(env):
-            for key in list(spec[group].keys()):
-                if key != "observation":
-                    del spec[group][key]
-        del spec["state"]
-        return spec
+        return self._group_entry_spec(env, "observation")
 
     def info_spec(self, env: EnvBase) -> Composite | None:
+        return self._group_entry_spec(env, "info")
+
+    def _group_entry_spec(self, env: EnvBase, entry: str) -> Composite:
+        """The env's observation spec with only ``entry`` left in each group (and no global state)."""
         spec = env.observation_spec.clone()
         for group in self.group_map(env):
             for key in list(spec[group].keys()):
-                if key != "info":
+                if key != entry:
                     del spec[group][key]
         del spec["state"]
         return spec
