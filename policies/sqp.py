@@ -345,10 +345,12 @@ class NLDMPFProblem:
         delta_b = sigma_map(zb, self.eps) - self.sigma_d_beta
         if derivatives == "forward":  # d delta / d q_i by moving q_i (q_ij = q_j - q_i)
             h = forward_difference_step(q)[:, :, None]  # (B, H, 1, 2)
-            G = np.stack([(sigma_map(z - h[..., k:k + 1] * np.eye(2)[k], self.eps) - self.sigma_d - delta) / h[..., k]
-                          for k in range(2)], axis=-1)
-            Gb = np.stack([(sigma_map(zb - h[..., k:k + 1] * np.eye(2)[k], self.eps) - self.sigma_d_beta - delta_b)
-                           / h[..., k] for k in range(2)], axis=-1)
+
+            def moved(rel: np.ndarray, sigma_ref: float, base: np.ndarray) -> np.ndarray:
+                return np.stack([(sigma_map(rel - h[..., k:k + 1] * np.eye(2)[k], self.eps) - sigma_ref - base)
+                                 / h[..., k] for k in range(2)], axis=-1)
+
+            G, Gb = moved(z, self.sigma_d, delta), moved(zb, self.sigma_d_beta, delta_b)
         else:
             G = -sigma_map_gradient(z, self.eps)  # d delta / d q_i  (q_ij = q_j - q_i)
             Gb = -sigma_map_gradient(zb, self.eps)
