@@ -279,7 +279,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Reproduce Table 1 and Figs. 3-4 of the paper.")
     parser.add_argument("--policies", nargs="+", default=["nldmpf", "olfati-saber"],
                         help="nldmpf, nldmpf-original, olfati-saber and/or paths of saved learned policies (.zip)")
-    parser.add_argument("--solver", default="both", choices=["exact", "original", "both"],
+    parser.add_argument("--solver", default="both", choices=[*NLDMPF_BY_SOLVER, "both"],
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
                              "quasi-Newton SQP emulated (row nldmpf-original) or both (default)")
     parser.add_argument("--scenario", default="obstacles", choices=sorted(flockenv.SCENARIOS))

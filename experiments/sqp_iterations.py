@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n-sqp", type=int, nargs="+", default=[1, 3, 10, 100])
     parser.add_argument("--duration", type=float, default=50.0, help="simulated time [s] (paper: 50)")
-    parser.add_argument("--solver", default="both", choices=["exact", "original", "both"],
+    parser.add_argument("--solver", default="both", choices=[*SOLVERS, "both"],
                         help="NLDMPF's solver: exact-Hessian SQP, the original's quasi-Newton SQP emulated, or both")
     parser.add_argument("--startup", default="original", choices=["original", "algorithm"],
                         help="first control step without neighbours (original, default) or as Algorithm 1")
