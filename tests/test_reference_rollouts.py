@@ -1,4 +1,5 @@
-"""Stored reference rollouts: both controllers on the float64 env end where they ended before issue 13.
+"""Stored reference rollouts: both controllers on the float64 env end where they ended before issue 13, and
+both envs give the observations, rewards and infos they gave before issue 14.
 
 ``tests/data/reference_rollouts.json`` holds the final states and last rewards of short runs recorded at
 commit 66f6602; refactors of the env or the controllers must reproduce them (to 1e-10: bit for bit on
@@ -37,3 +38,29 @@ def test_rollout_matches_the_stored_reference(name):
         obs, rewards, _, _, _ = env.step(policy.act(obs))
     np.testing.assert_allclose(env.states, REFERENCE[name]["states"], rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(list(rewards.values()), REFERENCE[name]["rewards"], rtol=1e-10, atol=1e-10)
+
+
+ENV_REFERENCE = np.load(Path(__file__).parent / "data" / "reference_env_rollouts.npz")
+
+
+@pytest.fixture(scope="module")
+def env_rollouts():
+    from tests.env_rollouts import record
+
+    return record()
+
+
+@pytest.mark.parametrize("case", sorted({key.split("/")[0] for key in ENV_REFERENCE.files}))
+def test_env_rollout_matches_the_stored_reference(case, env_rollouts):
+    """Both envs' observations, rewards, dones and numeric infos as at commit c467ba4 (bit for bit on this
+    machine; float32 to 1e-6 and float64 to 1e-10 for another libm's last digit)."""
+    keys = sorted(key for key in ENV_REFERENCE.files if key.split("/")[0] == case)
+    assert keys == sorted(key for key in env_rollouts if key.split("/")[0] == case)
+    for key in keys:
+        stored, now = ENV_REFERENCE[key], env_rollouts[key]
+        assert now.dtype == stored.dtype and now.shape == stored.shape, key
+        if stored.dtype.kind == "f":
+            tol = 1e-6 if stored.dtype == np.float32 else 1e-10
+            np.testing.assert_allclose(now, stored, rtol=tol, atol=tol, err_msg=key)
+        else:
+            np.testing.assert_array_equal(now, stored, err_msg=key)
