@@ -1,17 +1,15 @@
 """Train one parameter-shared RL policy (PPO or SAC, stable-baselines3) on a flockenv scenario.
 
-Every robot of B env copies is one row of the training VecEnv (by default a
-:class:`~flockenv.vector.BatchedFlockingEnv`, which steps all copies in one numpy call; ``--vec-env swarm``
-takes a :class:`~flockenv.sb3_vec.SwarmVecEnv` of FlockingEnvs, with the same observations and rewards), so
-one network acts for all robots. Observations (and rewards, for learning only) are normalised with
-``VecNormalize``. The output folder (printed at the end; an earlier one is never overwritten)
-holds ``model.zip``, ``vecnormalize.pkl`` (observation statistics), ``config.json`` (this run's
-settings and the env kwargs), ``progress.csv`` (SB3's logger, plus ``flocking/*``: the episode
-summaries of training episodes), ``eval.csv`` (deterministic evaluations on the full swarm:
-mean episode reward per robot, J_q, d_a, d_o and the episode summary), ``best_model.zip``
-(+ ``best_model_vecnormalize.pkl``) and ``checkpoints/``. Load the policy with
-:meth:`policies.learned.SB3Policy.load`; compare it with the controllers with
-``python -m experiments.compare --policies nldmpf olfati-saber OUT/model.zip``.
+Every robot of B env copies is one row of the training VecEnv, a :class:`~flockenv.vector.BatchedFlockingEnv`
+(the swarm core's SB3 adapter, which steps all copies at once with every option of the env: noise, the double
+integrator, ...), so one network acts for all robots. Observations (and rewards, for learning only) are
+normalised with ``VecNormalize``. The output folder (printed at the end; an earlier one is never overwritten)
+holds ``model.zip``, ``vecnormalize.pkl`` (observation statistics), ``config.json`` (this run's settings and
+the env kwargs), ``progress.csv`` (SB3's logger, plus ``flocking/*``: the episode summaries of training
+episodes), ``eval.csv`` (deterministic evaluations on the full swarm: mean episode reward per robot, J_q, d_a,
+d_o and the episode summary), ``best_model.zip`` (+ ``best_model_vecnormalize.pkl``) and ``checkpoints/``.
+Load the policy with :meth:`policies.learned.SB3Policy.load`; compare it with the controllers with ``python -m
+experiments.compare --policies nldmpf olfati-saber OUT/model.zip``.
 
     python -m experiments.train_rl --scenario free_flocking --total-timesteps 1000000 --out /tmp/flockenv_rl/ff
     python -m experiments.train_rl --scenario obstacles --algo sac --n-envs 2 --episode-steps 300 --out runs/sac
@@ -47,11 +45,9 @@ import flockenv
 from experiments.io import output_dir, write_json
 from experiments.rollout import run_episode
 from flockenv.rewards import RewardConfig
-from flockenv.sb3_vec import SwarmVecEnv
 from flockenv.vector import BatchedFlockingEnv
 
 ALGOS = ("ppo", "sac")
-VEC_ENVS = ("auto", "batched", "swarm")
 SUMMARY_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final")
 
 
@@ -81,10 +77,6 @@ class TrainConfig:
     """RewardConfig weights, KEY=VALUE."""
     normalize_obs: bool = True
     normalize_reward: bool = True
-    vec_env: str = "auto"
-    """Training VecEnv: "batched" (:class:`~flockenv.vector.BatchedFlockingEnv`, one numpy step for all
-    copies), "swarm" (:class:`~flockenv.sb3_vec.SwarmVecEnv`, one FlockingEnv per copy) or "auto" (batched
-    unless the env options need FlockingEnv, e.g. sensor noise). Both give the same observations and rewards."""
     curriculum: bool = False
     """Train on smaller swarms first, then on the full N."""
     curriculum_agents: list[int] = field(default_factory=list)
@@ -132,8 +124,6 @@ class TrainConfig:
             raise ValueError(f"initial_states must be 'random' or 'paper', got {self.initial_states!r}")
         if self.total_timesteps < 1 or self.n_envs < 1:
             raise ValueError("total_timesteps and n_envs must be >= 1")
-        if self.vec_env not in VEC_ENVS:
-            raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if not 0.0 < self.curriculum_fraction < 1.0:
@@ -243,7 +233,7 @@ class EpisodeMetricsCallback(BaseCallback):
 def evaluate_sb3(model: Any, normalizer: VecNormalize | None, env_kwargs: dict[str, Any], episodes: int,
                  seed: int) -> dict[str, float]:
     """Deterministic episodes of ``model`` on one env copy; means of the paper's metrics over episodes."""
-    venv = SwarmVecEnv(n_envs=1, seed=seed, **env_kwargs)
+    venv = BatchedFlockingEnv(n_envs=1, seed=seed, infos="full", **env_kwargs)
     rows: list[dict[str, float]] = []
     obs = venv.reset()
     for _ in range(episodes):
@@ -356,21 +346,11 @@ def make_model(cfg: TrainConfig, venv: VecNormalize, tensorboard_log: str | None
                tensorboard_log=tensorboard_log, device="cpu")
 
 
-def make_training_venv(kind: str, copies: int, seed: int, env_kwargs: dict[str, Any]) -> Any:
-    """``copies`` swarms of ``env_kwargs`` as one VecEnv of B * N rows: batched, swarm or auto (see TrainConfig)."""
-    if kind in ("batched", "auto"):
-        try:
-            return BatchedFlockingEnv(n_envs=copies, seed=seed, **env_kwargs)
-        except ValueError:
-            if kind == "batched":
-                raise
-    return SwarmVecEnv(n_envs=copies, seed=seed, **env_kwargs)
-
-
 def make_venv(cfg: TrainConfig, n_agents: int, copies: int, seed: int,
               previous: VecNormalize | None = None) -> VecNormalize:
-    """A normalised training VecEnv (``cfg.vec_env``); with ``previous``, continue its running statistics."""
-    venv = make_training_venv(cfg.vec_env, copies, seed, cfg.env_kwargs(n_agents))
+    """A normalised training VecEnv of ``copies`` swarms of ``n_agents``; with ``previous``, continue its running
+    statistics."""
+    venv = BatchedFlockingEnv(n_envs=copies, seed=seed, **cfg.env_kwargs(n_agents))
     norm = VecNormalize(venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma)
     if previous is not None:
         norm.obs_rms, norm.ret_rms = previous.obs_rms, previous.ret_rms
@@ -485,7 +465,7 @@ def parse_pairs(pairs: list[str]) -> dict[str, Any]:
 
 
 CHOICES: dict[str, Any] = {"scenario": sorted(flockenv.SCENARIOS), "algo": ALGOS, "initial_states": ("random", "paper"),
-                           "dynamics": ("unicycle", "double_integrator"), "vec_env": VEC_ENVS,
+                           "dynamics": ("unicycle", "double_integrator"),
                            "lr_schedule": ("constant", "linear")}
 """The allowed values of the :class:`TrainConfig` fields that have a fixed set."""
 FLAG_ALIASES = {"scenario_options": ("--scenario-option",)}

@@ -1,14 +1,14 @@
-"""Geometry shared by the env, the controllers and the metrics.
+"""The paper's geometry formulas, shared by the env, the controllers and the metrics (numpy).
 
-sigma-map (eq. 8), proximity graph (Sec. 2.2), beta-agents on circular obstacles
-(eqs. 21-22) and the look-ahead reference (eq. 17). Neighbour search uses
-``scipy.spatial.cKDTree`` so that it stays O(N log N).
+The sigma-map and its derivatives (eq. 8), beta-agents on circular obstacles (eqs. 21-22), the
+look-ahead reference (eq. 17) and the rotation into a robot's body frame. The proximity graph
+(Sec. 2.2) is in :mod:`flockenv.neighbours`; the env's compiled loops (:mod:`flockenv._kernels`)
+compute the same formulas bit for bit.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def sigma_map(z: np.ndarray, epsilon: float) -> np.ndarray:
@@ -27,62 +27,6 @@ def sigma_map_gradient(z: np.ndarray, epsilon: float) -> np.ndarray:
     """d sigma_eps(z) / dz = eps z / sqrt(1 + eps^2 |z|^2) (derivative of eq. 8)."""
     z = np.asarray(z, dtype=float)
     return epsilon * z / np.sqrt(1.0 + epsilon**2 * np.sum(z * z, axis=-1, keepdims=True))
-
-
-def neighbour_pairs(q: np.ndarray, r_c: float, return_distance: bool = False):
-    """Ordered pairs (i, j), i != j, with ``|q_i - q_j| < r_c`` (edge set E(q), Sec. 2.2).
-
-    Returns index arrays ``(i, j)`` holding every edge in both directions, sorted by (i, j), and
-    with ``return_distance=True`` also their distances ``|q_j - q_i|`` (what ``np.linalg.norm`` gives).
-    """
-    q = np.asarray(q, dtype=float)
-    n = len(q)
-    if n < 2:
-        empty = np.zeros(0, dtype=np.int64)
-        return (empty, empty, np.zeros(0)) if return_distance else (empty, empty)
-    pairs = cKDTree(q).query_pairs(r_c, output_type="ndarray")  # each edge once, a < b
-    a, b = pairs[:, 0], pairs[:, 1]
-    key = np.concatenate([a * n + b, b * n + a])  # both directions, sorted by (i, j) through one key
-    key.sort()
-    i, j = np.divmod(key, n)
-    qx, qy = q[:, 0].copy(), q[:, 1].copy()
-    dx = qx.take(j) - qx.take(i)
-    dy = qy.take(j) - qy.take(i)
-    dist = np.sqrt(dx * dx + dy * dy)  # = np.linalg.norm(q[j] - q[i], axis=-1), bit for bit
-    keep = dist < r_c  # query_pairs includes r_c itself; E(q) is strict
-    if not keep.all():
-        i, j, dist = i[keep], j[keep], dist[keep]
-    return (i, j, dist) if return_distance else (i, j)
-
-
-def neighbour_lists(n: int, i: np.ndarray, j: np.ndarray) -> list[np.ndarray]:
-    """Neighbour sets N_i (Sec. 2.2) as one sorted index array per agent."""
-    starts = np.searchsorted(i, np.arange(n + 1))
-    return [j[starts[a]:starts[a + 1]] for a in range(n)]
-
-
-def nearest_neighbours(q: np.ndarray, r_c: float, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest neighbours of each agent within ``r_c`` (strict), nearest first.
-
-    Returns ``(index, distance)`` shaped (N, k); missing entries are -1 and inf.
-    """
-    q = np.asarray(q, dtype=float)
-    n = len(q)
-    idx = np.full((n, k), -1, dtype=np.int64)
-    dist = np.full((n, k), np.inf)
-    if n < 2 or k == 0:
-        return idx, dist
-    kq = min(k + 1, n)
-    d, j = cKDTree(q).query(q, k=kq, distance_upper_bound=r_c)
-    d, j = d.reshape(n, kq), j.reshape(n, kq)
-    valid = (j != np.arange(n)[:, None]) & (j < n) & (d < r_c)
-    # keep the first k valid entries per row (rows are sorted by distance)
-    rank = np.cumsum(valid, axis=1) - 1
-    keep = valid & (rank < k)
-    rows, cols = np.nonzero(keep)
-    idx[rows, rank[rows, cols]] = j[rows, cols]
-    dist[rows, rank[rows, cols]] = d[rows, cols]
-    return idx, dist
 
 
 def beta_agents(q: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -22,10 +22,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from flockenv import kernels
-from flockenv.geometry import beta_agents, neighbour_pairs
+from flockenv import _kernels
+from flockenv.geometry import beta_agents
+from flockenv.neighbours import neighbour_pairs
 
-_DENSE_MAX_AGENTS = 128  # above this, per-step kd-trees beat dense pairwise distances
+SERIES_DENSE_MAX_AGENTS = 128
+"""The ``*_series`` functions take every pair's distance at every sample (T, N(N-1)/2) up to this many robots,
+and a kd-tree per sample above (the faster there). The env's per-step search is :mod:`flockenv.neighbours`'."""
 
 
 def _positions(x: np.ndarray) -> np.ndarray:
@@ -92,7 +95,7 @@ def graph_is_connected(n: int, i: np.ndarray, j: np.ndarray) -> bool:
         return True
     if len(i) < n - 1:  # a connected graph has at least n - 1 edges
         return False
-    return kernels.n_components(int(n), np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)) == 1
+    return _kernels.n_components(int(n), np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)) == 1
 
 
 # ---------------------------------------------------------------- trajectories
@@ -113,7 +116,7 @@ def _pair_distance_series(states: np.ndarray, r_c: float) -> tuple[np.ndarray, n
 def lattice_irregularity_series(states: np.ndarray, d: float, r_c: float) -> np.ndarray:
     """J_q (eq. 31) at every sample of a trajectory (T, N, n); NaN where there is no edge (a gap in a plot)."""
     states = np.asarray(states, dtype=float)
-    if states.shape[1] > _DENSE_MAX_AGENTS:
+    if states.shape[1] > SERIES_DENSE_MAX_AGENTS:
         series = np.array([lattice_irregularity(x, d, r_c) for x in states])
         return np.where(np.isinf(series), np.nan, series)
     dist, mask = _pair_distance_series(states, r_c)
@@ -126,7 +129,7 @@ def lattice_irregularity_series(states: np.ndarray, d: float, r_c: float) -> np.
 def min_agent_distance_series(states: np.ndarray, r_c: float) -> np.ndarray:
     """d_a at every sample of a trajectory (T, N, n)."""
     states = np.asarray(states, dtype=float)
-    if states.shape[1] > _DENSE_MAX_AGENTS:
+    if states.shape[1] > SERIES_DENSE_MAX_AGENTS:
         return np.array([min_agent_distance(x, r_c) for x in states])
     dist, mask = _pair_distance_series(states, r_c)
     if dist.shape[1] == 0:

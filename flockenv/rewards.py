@@ -6,9 +6,19 @@ All terms are <= 0 except ``progress``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from flockenv import _kernels
+from flockenv.geometry import sigma_map_scalar
+
+if TYPE_CHECKING:
+    from flockenv.dynamics import Dynamics
+    from flockenv.neighbours import Neighbours
+    from flockenv.scenarios import Scenario
 
 
 @dataclass(frozen=True)
@@ -48,3 +58,34 @@ INPUT_WEIGHTS = np.array([0.2, 0.1])
 """Diagonal of R per step (Sec. 4.1), used by the effort term."""
 
 TERM_NAMES = ("lattice", "isolation", "goal", "progress", "alignment", "obstacle", "effort", "collision")
+
+
+def reward_terms(model: Dynamics, x: np.ndarray, u: np.ndarray, nbrs: Neighbours, q: np.ndarray,
+                 look: np.ndarray | None, target_dist: np.ndarray, target_dist_prev: np.ndarray,
+                 beta_dist: np.ndarray, scenario: Scenario, config: RewardConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Every term of :class:`RewardConfig` for M robots as a table (T, M) and the collision count (M,).
+
+    Row t of the table is term :data:`TERM_NAMES` [t] of every robot (0 when its weight is 0); the reward is
+    the table's column sum. ``x``, ``q`` the states and positions after the step, ``u`` (M, m) the applied
+    (saturated) inputs, ``nbrs`` the proximity graph after it, ``look`` the look-ahead references (eq. 17)
+    (None without a target), ``target_dist`` and ``target_dist_prev`` the distances to the target after and
+    before the step, ``beta_dist`` (M, K) the beta-agent distances (eq. 21).
+    """
+    sc = scenario
+    graph = _kernels.Graph(nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist, nbrs.degree)
+    step = _kernels.StepOutcome(model.body_features(x), np.asarray(u, dtype=float), q, look if look is not None else q,
+                                target_dist, np.asarray(target_dist_prev, dtype=float), beta_dist)
+    return _kernels.reward_table(graph, step, _reward_weights(config, sc.epsilon, sc.d, sc.d_beta, sc.r_beta,
+                                                              look is not None))
+
+
+@functools.lru_cache(maxsize=16)
+def _reward_weights(config: RewardConfig, epsilon: float, d: float, d_beta: float, r_beta: float,
+                    with_target: bool) -> _kernels.RewardWeights:
+    """The constants of :func:`reward_terms` (cached): weights in :data:`TERM_NAMES` order, sigma_eps(d) and
+    sigma_eps(d_beta) (eqs. 8-9)."""
+    weights = np.array([getattr(config, name) for name in TERM_NAMES], dtype=float)
+    weights.flags.writeable = False
+    return _kernels.RewardWeights(weights, INPUT_WEIGHTS, float(config.collision_radius), bool(with_target),
+                                  float(epsilon), float(sigma_map_scalar(d, epsilon)),
+                                  float(sigma_map_scalar(d_beta, epsilon)), float(r_beta))

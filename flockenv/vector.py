@@ -1,16 +1,9 @@
-"""Batched flocking env: B independent swarms of N robots stepped in one call.
+"""Batched flocking env: B independent swarms of N robots stepped in one call, as an SB3 ``VecEnv``.
 
-:class:`BatchedFlockingEnv` is a Stable-Baselines3 ``VecEnv`` with one row per robot
-(``num_envs = B * N``; row ``b * N + i`` is robot ``i`` of swarm ``b``; one shared policy acts
-for every robot). It holds the states of all swarms in one array (B * N, n) and steps them with
-the model's batched ``step`` (:mod:`flockenv.dynamics`, eq. 30): no physics copy, no
-``FlockingEnv`` per swarm and no per-agent dicts.
-
-Its observations and rewards are those of :class:`~flockenv.env.FlockingEnv` with
-``obs_mode="flat"`` for the same states and actions: both envs build them with the helpers of
-:mod:`flockenv.features` (:func:`~flockenv.features.swarm_geometry`,
-:func:`~flockenv.features.flat_observations`, :func:`~flockenv.features.reward_terms`), which
-this module re-exports under their old names.
+:class:`BatchedFlockingEnv` is the Stable-Baselines3 ``VecEnv`` adapter of the swarm core
+(:class:`~flockenv.core.SwarmCore`, the same core :class:`~flockenv.env.FlockingEnv` adapts for
+PettingZoo): one row per robot (``num_envs = B * N``; row ``b * N + i`` is robot ``i`` of swarm ``b``;
+one shared policy acts for every robot), no ``FlockingEnv`` per swarm and no per-agent dicts.
 
 >>> from flockenv.vector import BatchedFlockingEnv
 >>> venv = BatchedFlockingEnv(n_envs=4, scenario="free_flocking", n_agents=8, initial_states="random", seed=0)
@@ -36,39 +29,26 @@ except ImportError:  # pragma: no cover - exercised only without the "rl" extra
     VecEnv = object
     VecEnvIndices = VecEnvObs = VecEnvStepReturn = Any
 
-from flockenv import metrics
+from flockenv import settings
+from flockenv.core import AGENT_INFO_KEYS, BLOCK_ROWS, REWARD_INFO_KEYS, SUMMARY_INFO_KEYS, SWARM_INFO_KEYS, SwarmCore
 from flockenv.dynamics import Dynamics
-from flockenv.env import AGENT_INFO_KEYS, REWARD_INFO_KEYS, SUMMARY_INFO_KEYS, FlockingEnv
-from flockenv.features import (
-    Geometry,
-    choose_neighbour_search,
-    flat_observations,
-    reward_terms,
-    swarm_geometry,
-)
-from flockenv.geometry import sigma_map_scalar
 from flockenv.rewards import TERM_NAMES, RewardConfig
-from flockenv.scenarios import Scenario, initial_states
+from flockenv.scenarios import Scenario
 
-BLOCK_ROWS = 4096
-"""A step handles the swarms in blocks of about this many robots (rows): the arrays of a block stay in cache."""
-
-SWARM_METRICS = ("t", "J_q", "d_a", "d_o", "n_edges", "centroid_to_target")
-
-
-# ------------------------------------------------------------------ the VecEnv
+INFO_MODES = ("minimal", "full")
 
 
 class BatchedFlockingEnv(VecEnv):
     """B independent flocking swarms of N robots as one SB3 ``VecEnv`` of ``B * N`` single-robot rows.
 
     ## Description
-    The swarms of :class:`~flockenv.env.FlockingEnv` (``obs_mode="flat"``), all stepped at once:
-    one call of the model's batched ``step`` (eq. 30) for the B * N robots, neighbours from all
-    pairs of a swarm for N <= :data:`DENSE_MAX_AGENTS` and from a grid of cells above,
-    observations and rewards from the helpers of :mod:`flockenv.features`. Swarm ``b`` gives the same
-    observations, rewards and dones as a ``FlockingEnv`` started from the same state and stepped
-    with the same actions.
+    The swarms of :class:`~flockenv.env.FlockingEnv`, all stepped at once by one
+    :class:`~flockenv.core.SwarmCore`: one call of the model's batched ``step`` (eq. 30) for the B * N
+    robots, neighbours from all pairs of a swarm for N <= :data:`~flockenv.neighbours.DENSE_MAX_AGENTS` and
+    from a grid of cells above. Every option of ``FlockingEnv`` works here (flat or local observations,
+    sensor and actuator noise, the double integrator, float64): swarm ``b`` gives the same observations,
+    rewards and dones as a ``FlockingEnv`` reset with seed ``s + b`` (or started from the same state) and
+    stepped with the same actions, bit for bit.
 
     ## Action Space
     ``Box(-u_max, u_max, (2,), float32)`` per row (force F [N], torque tau [N m]); actions of
@@ -76,7 +56,9 @@ class BatchedFlockingEnv(VecEnv):
     :attr:`saturation_count`); NaN or inf raise ``ValueError`` naming the row, swarm and robot.
 
     ## Observation Space
-    ``FlockingEnv``'s flat observation ``Box(-inf, inf, (2 + 6K + 4K_o + 4,), float32)`` per row.
+    ``FlockingEnv``'s observation space per row: the flat ``Box(-inf, inf, (2 + 6K + 4K_o + 4,), float32)``,
+    observations (B * N, D); or with ``obs_mode="local"`` its ``Dict``, observations a dict of (B * N, ...)
+    arrays (SB3's ``MultiInputPolicy``); ``neighbour_ids`` are robot indices within the swarm.
 
     ## Rewards
     Per row, ``FlockingEnv``'s reward (float32); the terms of the last step are in
@@ -89,8 +71,9 @@ class BatchedFlockingEnv(VecEnv):
     ## Seeding
     ``seed(s)`` (or ``seed=s``, or an SB3 algorithm's ``seed=``) makes swarm ``b`` draw its next
     reset from ``np.random.default_rng(s + b)``, exactly as ``FlockingEnv.reset(seed=s + b)``;
-    later auto-resets continue that swarm's generator (as ``FlockingEnv.reset()`` does). Without
-    a seed the swarms get independent generators spawned from one fresh ``SeedSequence``.
+    later auto-resets continue that swarm's generator (as ``FlockingEnv.reset()`` does), and the swarm's
+    sensor and actuator noise comes from it too. Without a seed the swarms get independent generators
+    spawned from one fresh ``SeedSequence``.
 
     ## Episode End
     Per swarm, independently: truncation at ``max_steps`` steps, termination at a collision with
@@ -103,10 +86,10 @@ class BatchedFlockingEnv(VecEnv):
 
     ## Infos
     ``infos="minimal"`` (default): empty dicts except at episode ends (above). ``infos="full"``:
-    every row also gets ``FlockingEnv``'s numeric entries but ``connected`` (``t``, ``J_q``, ``d_a``,
-    ``d_o``, ``n_edges``, ``centroid_to_target``, the ``summary_*`` keys, ``n_neighbours``, ``saturated``,
-    ``saturation_count``, ``reward_<term>``), which costs a Python loop over the rows.
-    :meth:`swarm_metrics` gives those swarm metrics as (B,) arrays at any time.
+    every row also gets ``FlockingEnv``'s numeric entries (:data:`~flockenv.env.INFO_KEYS`: the swarm
+    metrics, the ``summary_*`` keys, ``n_neighbours``, ``saturated``, ``saturation_count``, ``reward_<term>``),
+    which costs a Python loop over the rows. :meth:`swarm_metrics` gives the swarm metrics as (B,) arrays
+    at any time.
 
     ## Arguments
     | argument | default | meaning |
@@ -115,14 +98,14 @@ class BatchedFlockingEnv(VecEnv):
     | seed | None | base seed of the first reset (swarm b gets seed + b) |
     | neighbour_search | "auto" | "dense", "grid", "kdtree" or "auto" (dense up to 32 robots, grid above) |
     | infos | "minimal" | "minimal" or "full" |
+    | block_rows | 4096 | a step handles about this many robots at a time (cache-sized arrays) |
     | **env_kwargs | | :class:`~flockenv.env.FlockingEnv`'s arguments (scenario, n_agents, initial_states, |
-    | | | dt, max_steps, dynamics, max_neighbours, max_obstacles, reward, transient_skip, scenario options); |
-    | | | ``obs_mode`` must be "flat", ``render_mode`` None and the sensor/actuator noises 0 |
+    | | | obs_mode, dt, max_steps, dynamics, max_neighbours, max_obstacles, reward, transient_skip, noises, |
+    | | | dtype, scenario options) but ``render_mode`` and the log switches |
 
     The step has no Python loop over robots or swarms with the dense or the grid search (the loops
-    are compiled, :mod:`flockenv.kernels`); the kd-tree search loops over swarms (O(N log N) each);
-    an auto-reset loops over the finished swarms only, to draw each one's initial states from its own
-    generator.
+    are compiled, :mod:`flockenv._kernels`); the kd-tree search loops over swarms (O(N log N) each), and so
+    do the noise draws (each swarm's from its generator) and an auto-reset (over the finished swarms only).
     """
 
     metadata = {"render_modes": []}
@@ -133,68 +116,29 @@ class BatchedFlockingEnv(VecEnv):
             raise ImportError("BatchedFlockingEnv needs stable-baselines3: pip install -e '.[rl]'")
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs}")
-        if infos not in ("minimal", "full"):
-            raise ValueError(f"infos must be 'minimal' or 'full', got {infos!r}")
-        obs_mode = env_kwargs.pop("obs_mode", "flat")
-        if obs_mode != "flat":
-            raise ValueError(f"BatchedFlockingEnv needs obs_mode='flat', got {obs_mode!r}")
-        if env_kwargs.get("render_mode") is not None:
-            raise ValueError("BatchedFlockingEnv does not render; use FlockingEnv(render_mode=...) for a swarm")
-        # one FlockingEnv parses and checks the arguments: same scenario, model, spaces and defaults
-        self.template = FlockingEnv(obs_mode="flat", **env_kwargs)
-        tpl = self.template
-        noisy = {name: getattr(tpl, name, 0.0) for name in ("position_noise", "state_noise", "actuator_noise")}
-        if any(noisy.values()):
-            raise ValueError(f"BatchedFlockingEnv has no sensor or actuator noise (got {noisy}); "
-                             "use flockenv.sb3_vec.SwarmVecEnv for noisy swarms")
-        self.scenario: Scenario = tpl.scenario
-        self.model: Dynamics = tpl.model
-        self.reward_config: RewardConfig = tpl.reward_config
-        self.max_steps = tpl.max_steps
-        self.dt = tpl.dt
-        self.transient_skip = tpl.transient_skip
-        self.max_neighbours = tpl.max_neighbours
-        self.max_obstacles = tpl.max_obstacles
+        if infos not in INFO_MODES:
+            raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
+        for name in ("render_mode", "record_trajectory", "render_speed"):
+            if env_kwargs.pop(name, None) not in (None, False):
+                raise ValueError(f"BatchedFlockingEnv has no {name}; use FlockingEnv({name}=...) for one swarm")
+        self.settings = settings.make_settings(neighbour_search=neighbour_search, **env_kwargs)
+        s = self.settings
+        self.scenario: Scenario = s.scenario
+        self.model: Dynamics = s.model
+        self.reward_config: RewardConfig = s.reward
+        self.dt, self.transient_skip = s.scenario.dt, s.transient_skip
+        self.max_neighbours, self.max_obstacles, self.obs_mode = s.max_neighbours, s.max_obstacles, s.obs_mode
         self.n_swarms = int(n_envs)
         self.n_agents = self.scenario.n_agents
-        self.neighbour_search = choose_neighbour_search(self.n_agents, neighbour_search)
+        self.neighbour_search = s.neighbour_search
         """The neighbour search of the step: "dense", "grid" or "kdtree" (the same neighbours)."""
         self.info_mode = infos
         self.render_mode = None
-        spec = env_kwargs.get("initial_states", "auto")
-        if isinstance(spec, str):
-            if spec == "auto":
-                spec = "paper" if self.scenario.paper_states is not None else "random"
-        else:
-            spec = initial_states(self.scenario, spec, np.random.default_rng(0), self.model.state_dim)
-        self._initial_spec = spec
-        agent = tpl.possible_agents[0]
-        super().__init__(self.n_swarms * self.n_agents, tpl.observation_space(agent), tpl.action_space(agent))
-        self._obstacles = self.scenario.obstacle_array
-        self._target = self.scenario.target_array
-        self._u_max = np.asarray(self.scenario.u_max, dtype=float)
-        self._u_low = -self._u_max
-        self._sigma_d = float(sigma_map_scalar(self.scenario.d, self.scenario.epsilon))  # sigma_eps(d), eq. 9
-        self._sigma_d_beta = float(sigma_map_scalar(self.scenario.d_beta, self.scenario.epsilon))
-        B, N, M = self.n_swarms, self.n_agents, self.num_envs
-        per_block = max(1, int(block_rows) // N)  # swarms per block
-        self._blocks = [(slice(s * N, min(s + per_block, B) * N), slice(s, min(s + per_block, B)))
-                        for s in range(0, B, per_block)]
-        self._swarm_of_row = np.repeat(np.arange(B), N)
-        self._x = np.zeros((M, self.model.state_dim))
-        self._rngs: list[np.random.Generator | None] = [None] * B
-        self._swarm_seeds: list[int | None] = [None] * B
+        super().__init__(self.n_swarms * self.n_agents, settings.observation_space(s), settings.action_space(s))
+        self._core = SwarmCore(s, self.n_swarms, block_rows)
+        self._swarm_seeds: list[int | None] = [None] * self.n_swarms
         self._actions: np.ndarray | None = None
-        self._obs = np.zeros((M, *self.observation_space.shape), dtype=np.float32)
-        self.steps = np.zeros(B, dtype=np.int64)
-        self.saturation_count = np.zeros(M, dtype=np.int64)
-        self.last_rewards = np.zeros(M)
-        self.last_reward_terms: dict[str, np.ndarray] = {name: np.zeros(M) for name in TERM_NAMES}
-        self._returns = np.zeros(M)
-        self._target_dist = np.zeros(M)
-        # online episode statistics (EpisodeSummary without a stored trajectory), per swarm / per row
-        self._stats = metrics.RunningSummary(B, N, self.dt, self.transient_skip, self.scenario.r_beta)
-        self._block_geos: list[Geometry] | None = None  # geometry of each block's current states
+        self._returns = np.zeros(self.num_envs)
         self._t_start = time.time()
         self._started = False
         if seed is not None:
@@ -214,15 +158,14 @@ class BatchedFlockingEnv(VecEnv):
     def reset(self) -> VecEnvObs:
         if not self._started and all(s is None for s in self._swarm_seeds):
             children = np.random.SeedSequence().spawn(self.n_swarms)
-            self._rngs = [np.random.default_rng(c) for c in children]
+            self._core.generators = [np.random.default_rng(c) for c in children]
         self._started = True
-        self._obs = np.zeros_like(self._obs)  # a new array: never write into one handed out before
         self._reset_swarms(np.arange(self.n_swarms))
         self.reset_infos = [{"copy_index": b, "agent_index": i} for b in range(self.n_swarms)
                             for i in range(self.n_agents)]
         self._reset_seeds()
         self._reset_options()
-        return self._obs
+        return self._core.observations
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -234,49 +177,24 @@ class BatchedFlockingEnv(VecEnv):
             raise RuntimeError("step() before reset(); call reset() first")
         u = self._action_array(self._actions)
         self._actions = None
-        B, N, M = self.n_swarms, self.n_agents, self.num_envs
-        u_applied = np.minimum(np.maximum(u, self._u_low), self._u_max)  # saturation, as np.clip
-        saturated = (u_applied != u).any(axis=1)
-        self.saturation_count += saturated
-        self.steps += 1
-        self._stats.add_inputs(u_applied)
-        if len(self._blocks) == 1:
-            obs, reward, terms, collided, geo = self._advance(self._blocks[0], u_applied)
-            self._block_geos = [geo]
-        else:  # block by block (a loop over a few blocks of swarms, not over swarms): cache-sized arrays
-            obs = np.empty_like(self._obs)
-            reward, collided = np.empty(M), np.empty(M, dtype=np.int64)
-            terms = np.empty((len(TERM_NAMES), M))
-            geos = []
-            for block in self._blocks:
-                rs = block[0]
-                obs[rs], reward[rs], terms[:, rs], collided[rs], geo = self._advance(block, u_applied[rs])
-                geos.append(geo)
-            self._block_geos = geos
-        self.last_rewards = reward
-        self.last_reward_terms = dict(zip(TERM_NAMES, terms, strict=True))
-        self._returns += reward
-        self._obs = obs
-        if self.reward_config.terminate_on_collision:
-            terminated = np.bincount(self._swarm_of_row, collided > 0, minlength=B) > 0
-            truncated = (self.steps >= self.max_steps) & ~terminated
-            done = terminated | truncated
-        else:
-            truncated = done = self.steps >= self.max_steps
-        dones = np.repeat(done, N)
-        infos = self._step_infos(saturated, terms) if self.info_mode == "full" else [{} for _ in range(M)]
-        rewards = reward.astype(np.float32)
+        core, N = self._core, self.n_agents
+        saturated = core.step(u)
+        self._returns += core.rewards
+        terminated, truncated = core.episode_ends()
+        done = terminated | truncated
+        infos = self._step_infos(saturated) if self.info_mode == "full" else [{} for _ in range(self.num_envs)]
+        rewards = core.rewards.astype(np.float32)
+        obs = core.observations
         if done.any():
             finished = np.flatnonzero(done)
             summaries = self.episode_summaries(finished)
             elapsed = round(time.time() - self._t_start, 6)
             for b, summary in zip(finished.tolist(), summaries, strict=True):
-                rows = range(b * N, (b + 1) * N)
-                trunc = bool(truncated[b])
-                length = int(self.steps[b])
-                for i, r in enumerate(rows):
+                trunc, length = bool(truncated[b]), int(core.steps[b])
+                for i in range(N):
+                    r = b * N + i
                     info = infos[r]
-                    info["terminal_observation"] = obs[r].copy()
+                    info["terminal_observation"] = self._row_observation(obs, r)
                     info["TimeLimit.truncated"] = trunc
                     info["episode_summary"] = dict(summary)
                     info["episode"] = {"r": float(self._returns[r]), "l": length, "t": elapsed, **summary}
@@ -285,7 +203,8 @@ class BatchedFlockingEnv(VecEnv):
             for b in finished.tolist():
                 for i in range(N):
                     self.reset_infos[b * N + i] = {"copy_index": b, "agent_index": i}
-        return obs, rewards, dones, infos  # obs is this step's new array (finished swarms' rows reset)
+        # this step's new observations, the finished swarms' rows those of their next episode's start
+        return core.observations, rewards, np.repeat(done, N), infos
 
     def close(self) -> None:
         pass
@@ -314,43 +233,55 @@ class BatchedFlockingEnv(VecEnv):
     # ------------------------------------------------------------------ extras
 
     @property
+    def max_steps(self) -> int:
+        """Truncation step (settable, e.g. for a curriculum; counts from the episode's start)."""
+        return self._core.max_steps
+
+    @max_steps.setter
+    def max_steps(self, value: int) -> None:
+        self._core.max_steps = settings.count("max_steps", value, minimum=1)
+
+    @property
     def states(self) -> np.ndarray:
         """Current states (B, N, n) (a copy)."""
-        return self._x.reshape(self.n_swarms, self.n_agents, -1).copy()
+        return self._core.x.reshape(self.n_swarms, self.n_agents, -1).copy()
+
+    @property
+    def steps(self) -> np.ndarray:
+        """Steps of each swarm's episode so far (B,)."""
+        return self._core.steps
+
+    @property
+    def saturation_count(self) -> np.ndarray:
+        """Saturated steps of each row's episode so far (B * N,)."""
+        return self._core.saturation_count
+
+    @property
+    def last_rewards(self) -> np.ndarray:
+        """The last step's rewards (B * N,) float64."""
+        return self._core.rewards
+
+    @property
+    def last_reward_terms(self) -> dict[str, np.ndarray]:
+        """The last step's reward terms, name -> (B * N,) float64."""
+        return dict(zip(TERM_NAMES, self._core.reward_terms, strict=True))
 
     def sample_actions(self, rng: np.random.Generator | None = None) -> np.ndarray:
         """Uniformly random actions (B * N, 2) float32 in the action box."""
         rng = np.random.default_rng() if rng is None else rng
-        hi = self._u_max
+        hi = self._core.u_max
         return rng.uniform(-hi, hi, (self.num_envs, len(hi))).astype(np.float32)
 
     def swarm_metrics(self) -> dict[str, np.ndarray]:
         """``FlockingEnv``'s swarm infos of the current states as (B,) arrays: t, J_q (eq. 31, inf
-        without an edge), d_a, d_o (inf without a pair), n_edges, centroid_to_target (inf without a target)."""
-        if self._block_geos is None:
-            self._block_geos = [self._observe(self._x[rows])[1] for rows, _ in self._blocks]
-        B, N = self.n_swarms, self.n_agents
-        count, sq = np.zeros(B, dtype=np.int64), np.zeros(B)
-        for (_, swarms), geo in zip(self._blocks, self._block_geos, strict=True):
-            nbrs = geo.nbrs
-            swarm = nbrs.pair_i // N
-            nb = swarms.stop - swarms.start
-            count[swarms] = np.bincount(swarm, minlength=nb)
-            sq[swarms] = np.bincount(swarm, (nbrs.pair_dist - self.scenario.d) ** 2, minlength=nb)
-        j_q = np.where(count > 0, sq / np.maximum(count, 1), np.inf)  # inf without an edge, as FlockingEnv
-        if self._target is not None:
-            centroid = self.model.position(self._x).reshape(B, N, 2).mean(axis=1)
-            c2t = np.linalg.norm(centroid - self._target, axis=-1)
-        else:
-            c2t = np.full(B, np.inf)
-        return {"t": self.steps * self.dt, "J_q": j_q, "d_a": self._stats.d_a.copy(), "d_o": self._stats.d_o.copy(),
-                "n_edges": count // 2, "centroid_to_target": c2t}
+        without an edge), d_a, d_o (inf without a pair), n_edges, connected, centroid_to_target (inf without
+        a target)."""
+        return {key: np.asarray(value) for key, value in self._core.swarm_metrics().items()}
 
     def episode_summaries(self, swarms: Sequence[int] | np.ndarray | None = None) -> list[dict[str, float]]:
         """The :class:`~flockenv.metrics.EpisodeSummary` of each swarm's episode so far, as dicts."""
         swarms = np.arange(self.n_swarms) if swarms is None else np.asarray(swarms, dtype=np.int64)
-        j_q = self.swarm_metrics()["J_q"]
-        return [summary.as_dict() for summary in self._stats.summaries(swarms, self.steps[swarms], j_q[swarms])]
+        return [summary.as_dict() for summary in self._core.summaries(swarms)]
 
     # ------------------------------------------------------------------ internals
 
@@ -376,71 +307,42 @@ class BatchedFlockingEnv(VecEnv):
             raise ValueError(f"action of row {r} (swarm {b}, robot_{i}) is not finite: {u[r]}")
         return u
 
-    def _observe(self, x: np.ndarray) -> tuple[np.ndarray, Geometry]:
-        """Observations and geometry of the robots ``x`` (b' * N, n) of some whole swarms."""
-        sc = self.scenario
-        geo = swarm_geometry(self.model, x, self.n_agents, sc.r_c, self.max_neighbours, self._obstacles,
-                             self._target, sc.d_l, self.neighbour_search)
-        return flat_observations(self.model, x, geo, sc, self.max_obstacles), geo
-
-    def _advance(self, block: tuple[slice, slice], u: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Geometry]:
-        """One step of the swarms of ``block`` (rows, swarms) with applied inputs ``u``: dynamics (eq. 30),
-        observations, reward terms and the episode statistics. Returns obs, reward, the reward terms (T, rows)
-        in ``TERM_NAMES`` order, collisions, geometry."""
-        rows, swarms = block
-        x = self.model.step(self._x[rows], u)  # every robot of the block at once
-        self._x[rows] = x
-        obs, geo = self._observe(x)
-        terms, collided = reward_terms(self.model, x, u, geo, self._target_dist[rows], self.scenario,
-                                       self.reward_config, self._sigma_d, self._sigma_d_beta)
-        self._target_dist[rows] = geo.target_dist
-        reward = np.add.reduce(terms, axis=0)
-        self._record_stats(swarms, geo)
-        return obs, reward, terms, collided, geo
-
-    def _record_stats(self, swarms: np.ndarray | slice | None, geo: Geometry) -> None:
-        """d_a, d_o of the new sample of ``swarms`` (None: all; the swarms of ``geo``) and the episode's running
-        min_d_a (after ``transient_skip``), min_d_o and first/last step near an obstacle (t_o)."""
-        sel = slice(None) if swarms is None else swarms
-        self._stats.add_sample(sel, self.steps[sel], geo.nbrs.swarm_min, geo.beta_dist)
+    @staticmethod
+    def _row_observation(obs: np.ndarray | dict[str, np.ndarray], r: int) -> np.ndarray | dict[str, np.ndarray]:
+        """Row r of the observations (a copy)."""
+        if isinstance(obs, dict):
+            return {key: value[r].copy() for key, value in obs.items()}
+        return obs[r].copy()
 
     def _reset_swarms(self, swarms: np.ndarray) -> None:
-        """Draw new initial states for ``swarms`` (sorted indices) and recompute their observations."""
-        N, nx = self.n_agents, self.model.state_dim
-        x = self._x.reshape(self.n_swarms, N, nx)
+        """New episodes for ``swarms`` (sorted indices): a seeded swarm gets a new generator, then the core
+        draws the initial states (``set_options``' ``initial_states``, else the settings')."""
+        N, core = self.n_agents, self._core
         for b in swarms.tolist():
             seed = self._swarm_seeds[b]
-            if seed is not None or self._rngs[b] is None:
-                self._rngs[b] = np.random.default_rng(seed)
+            if seed is not None or core.generators[b] is None:
+                core.generators[b] = np.random.default_rng(seed)
                 self._swarm_seeds[b] = None
-            options = self._options[b * N] or {}
-            spec = options.get("initial_states", self._initial_spec)
-            x[b] = initial_states(self.scenario, spec, self._rngs[b], nx)
+        specs = [(self._options[b * N] or {}).get("initial_states") for b in swarms.tolist()]
+        core.reset(swarms, specs)
         rows = (swarms[:, None] * N + np.arange(N)).reshape(-1)
-        obs, geo = self._observe(x[swarms].reshape(-1, nx))
-        self._obs[rows] = obs
-        self._target_dist[rows] = geo.target_dist
-        self.steps[swarms] = 0
-        self.saturation_count[rows] = 0
         self._returns[rows] = 0.0
-        self._stats.reset(swarms)
-        self._record_stats(swarms, geo)
-        self._block_geos = None  # recomputed by block when swarm_metrics() asks for it
         for b in swarms.tolist():
             self._options[b * N] = {}
 
-    def _step_infos(self, saturated: np.ndarray, terms: np.ndarray) -> list[dict[str, Any]]:
-        """``FlockingEnv``-like per-row infos (``infos="full"``: its keys but ``connected``)."""
-        B, N = self.n_swarms, self.n_agents
-        swarm = self.swarm_metrics()
-        columns = {key: np.asarray(value, dtype=float if key != "n_edges" else np.int64).tolist()
-                   for key, value in swarm.items()}
-        summaries = [s.as_dict() for s in self._stats.summaries(np.arange(B), self.steps, swarm["J_q"])]
-        per_swarm = [{**{key: columns[key][b] for key in SWARM_METRICS},
-                      **{key: summaries[b][key[len("summary_"):]] for key in SUMMARY_INFO_KEYS}} for b in range(B)]
-        degree = np.concatenate([geo.nbrs.degree for geo in self._block_geos]).tolist()
-        rows = zip(degree, saturated.tolist(), self.saturation_count.tolist(), *terms.tolist(), strict=True)
+    def _step_infos(self, saturated: np.ndarray) -> list[dict[str, Any]]:
+        """``FlockingEnv``'s per-row infos (``infos="full"``, :data:`~flockenv.env.INFO_KEYS`) with
+        ``copy_index`` and ``agent_index``."""
+        core, N = self._core, self.n_agents
+        j_q = core.lattice_irregularity()
+        swarm = core.swarm_metrics(j_q)
+        summaries = [s.as_dict() for s in core.summaries(np.arange(self.n_swarms), j_q)]
+        per_swarm = [{**{key: swarm[key][b] for key in SWARM_INFO_KEYS},
+                      **{key: summaries[b][key[len("summary_"):]] for key in SUMMARY_INFO_KEYS}}
+                     for b in range(self.n_swarms)]
+        degree = core.neighbours().degree.tolist()
+        rows = zip(degree, saturated.tolist(), core.saturation_count.tolist(), *core.reward_terms.tolist(),
+                   strict=True)
         keys = AGENT_INFO_KEYS + REWARD_INFO_KEYS
         return [{**per_swarm[r // N], **dict(zip(keys, row, strict=True)), "copy_index": r // N, "agent_index": r % N}
                 for r, row in enumerate(rows)]

@@ -36,10 +36,15 @@ BATCHED = {
 }
 
 
-def numeric(info):
-    """The info's numbers in key order (the time-limit flag, present at episode ends only, left out)."""
+SKIPPED_INFO_KEYS = ("TimeLimit.truncated",)
+"""Left out of the recorded infos: the time-limit flag (at episode ends only); the batched env's also leave
+out ``connected``, which they gained with issue 14."""
+
+
+def numeric(info, skip=SKIPPED_INFO_KEYS):
+    """The info's numbers in key order, but :data:`SKIPPED_INFO_KEYS`."""
     return [float(v) for k, v in sorted(info.items())
-            if k != "TimeLimit.truncated" and isinstance(v, (int, float, bool, np.floating, np.integer))]
+            if k not in skip and isinstance(v, (int, float, bool, np.floating, np.integer))]
 
 
 def flocking(kwargs, steps, out, name):
@@ -84,7 +89,7 @@ def batched(kwargs, steps, out, name):
         rec["obs"].append(obs.copy())
         rec["rew"].append(rew)
         rec["done"].append(dones)
-        rec["info"].append(np.array([numeric(i) for i in infos]))
+        rec["info"].append(np.array([numeric(i, SKIPPED_INFO_KEYS + ("connected",)) for i in infos]))
         ends = [np.r_[i["terminal_observation"].ravel(), numeric(i["episode_summary"]), i["episode"]["r"],
                       i["TimeLimit.truncated"]] for i in infos if "terminal_observation" in i]
         rec["term"].append(np.concatenate(ends) if ends else np.zeros(0))

@@ -77,32 +77,40 @@ def bench_vector(args: argparse.Namespace) -> dict[str, Any]:
     best = max(rows, key=lambda r: r["agent_steps_per_s"])
     table += (f"\nbest: {best['agent_steps_per_s']:.0f} agent-steps/s at B={best['n_envs']} "
               f"(scenario {args.scenario}, random actions)")
-    training = _batched_vs_swarm_vec_env(args)
+    training = _batched_vs_supersuit(args)
     table += "\n\n" + training["table"] + f"\nload average: before {load_before}, after {load_average()}"
     return {"rows": rows, "best": {"n_envs": best["n_envs"], "agent_steps_per_s": best["agent_steps_per_s"]},
             "training_vec_envs": training, "scenario": args.scenario, "load_average_before": load_before,
             "load_average_after": load_average(), "table": table}
 
 
-def _batched_vs_swarm_vec_env(args: argparse.Namespace, copies: int = 4, n_agents: int = 20) -> dict[str, Any]:
-    """The two training VecEnvs of train_rl (its default 4 copies of 20 robots), alternating: agent-steps/s."""
-    from flockenv.sb3_vec import SwarmVecEnv
+def _batched_vs_supersuit(args: argparse.Namespace, copies: int = 4, n_agents: int = 20) -> dict[str, Any]:
+    """train_rl's training VecEnv (its default 4 copies of 20 robots) against the field's route to SB3 for a
+    ParallelEnv, SuperSuit's ``concat_vec_envs_v1(pettingzoo_env_to_vec_env_v1(env), B)`` (one FlockingEnv per
+    copy, minimal infos, the same observations), alternating: agent-steps/s."""
+    try:
+        import supersuit as ss
+    except ImportError:
+        return {"skipped": "supersuit is not installed", "table": "training VecEnvs: skipped (pip install supersuit)"}
+    from flockenv.env import FlockingEnv
 
-    swarm = SwarmVecEnv(n_envs=copies, scenario=args.scenario, n_agents=n_agents, initial_states="random",
-                        max_steps=10**7, seed=0, **_bench_box(n_agents))
-    swarm.reset()
+    env = FlockingEnv(scenario=args.scenario, n_agents=n_agents, initial_states="random", max_steps=10**7,
+                      infos="minimal", record_trajectory=False, **_bench_box(n_agents))
+    theirs_env = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), copies, num_cpus=0,
+                                       base_class="stable_baselines3")
+    theirs_env.reset()
     batched = BatchedBench(copies, n_agents, args.scenario)
     pool = batched.pool
     mine, theirs = [], []
     for _ in range(args.repeats):
         mine.append(batched.rate(args.min_time))
-        theirs.append(timed_rate(lambda k: swarm.step(pool[k % len(pool)]), args.min_time))
+        theirs.append(timed_rate(lambda k: theirs_env.step(pool[k % len(pool)]), args.min_time))
     b, w = statistics.median(mine), statistics.median(theirs)
     rows = copies * n_agents
     table = (f"training VecEnvs, {copies} copies of {n_agents} robots: BatchedFlockingEnv {b * rows:.0f}, "
-             f"SwarmVecEnv {w * rows:.0f} agent-steps/s -> {b / w:.1f}x")
+             f"SuperSuit concat_vec_envs of FlockingEnvs {w * rows:.0f} agent-steps/s -> {b / w:.1f}x")
     return {"copies": copies, "n_agents": n_agents, "batched_agent_steps_per_s": b * rows,
-            "swarm_agent_steps_per_s": w * rows, "ratio": b / w, "table": table}
+            "supersuit_agent_steps_per_s": w * rows, "ratio": b / w, "table": table}
 
 
 def fit_exponent(n: Sequence[float], t: Sequence[float]) -> float:

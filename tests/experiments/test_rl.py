@@ -1,9 +1,8 @@
-"""RL baselines: the SB3 VecEnv adapter (flockenv/sb3_vec.py), training (experiments/train_rl.py), SB3Policy."""
+"""RL baselines: SB3 on the batched env (flockenv/vector.py), training (experiments/train_rl.py), SB3Policy."""
 
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 
@@ -17,149 +16,21 @@ from stable_baselines3.common.vec_env import VecCheckNan, VecMonitor, VecNormali
 
 import flockenv  # noqa: E402
 from experiments import compare, train_rl  # noqa: E402
-from flockenv.env import REWARD_INFO_KEYS, SUMMARY_INFO_KEYS  # noqa: E402
-from flockenv.rewards import RewardConfig  # noqa: E402
-from flockenv.sb3_vec import SwarmVecEnv  # noqa: E402
+from flockenv.vector import BatchedFlockingEnv  # noqa: E402
 from policies.learned import RandomPolicy, SB3Policy, ZeroPolicy  # noqa: E402
 
 SMALL = {"scenario": "free_flocking", "n_agents": 4, "initial_states": "random"}
 
 
-def small_venv(n_envs: int = 2, seed: int | None = 0, **kwargs) -> SwarmVecEnv:
-    return SwarmVecEnv(n_envs=n_envs, seed=seed, **{**SMALL, **kwargs})
+def small_venv(n_envs: int = 2, seed: int | None = 0, **kwargs) -> BatchedFlockingEnv:
+    return BatchedFlockingEnv(n_envs=n_envs, seed=seed, infos="full", **{**SMALL, **kwargs})
 
 
-def zero_actions(venv: SwarmVecEnv) -> np.ndarray:
+def zero_actions(venv: BatchedFlockingEnv) -> np.ndarray:
     return np.zeros((venv.num_envs, 2), dtype=np.float32)
 
 
-# ---------------------------------------------------------------------- the adapter
-
-
-def test_rows_spaces_and_vec_env_api():
-    assert not small_venv(n_envs=1).envs[0].record_trajectory  # no log by default: constant memory
-    venv = small_venv(n_envs=3, record_trajectory=True)
-    assert venv.num_envs == 12 and venv.n_copies == 3 and venv.n_agents == 4
-    obs = venv.reset()
-    assert obs.shape == (12, 50) and obs.dtype == np.float32
-    assert all(venv.observation_space.contains(o) for o in obs)
-    actions = np.zeros((12, 2), dtype=np.float32)
-    actions[1 * 4 + 2] = (0.5, -0.25)  # row b * N + i = robot 2 of copy 1
-    obs, rewards, dones, infos = venv.step(actions)
-    assert rewards.shape == (12,) and rewards.dtype == np.float32
-    assert dones.shape == (12,) and dones.dtype == bool and not dones.any()
-    assert len(infos) == 12 and all(isinstance(i, dict) for i in infos)
-    assert [(i["copy_index"], i["agent_index"]) for i in infos[3:6]] == [(0, 3), (1, 0), (1, 1)]
-    applied = [env.trajectory()[2][0] for env in venv.envs]
-    assert np.allclose(applied[1][2], (0.5, -0.25))
-    assert np.count_nonzero(np.concatenate(applied)) == 2
-    # per-row attributes and methods (rows of one copy share their copy's)
-    assert venv.get_attr("dt") == [0.3] * 12
-    assert venv.get_attr("max_steps", indices=[0, 4]) == [167, 167]
-    assert venv.env_method("state", indices=[0, 1, 4])[0].shape == (20,)
-    assert venv.env_is_wrapped(VecMonitor) == [False] * 12
-    venv.set_attr("transient_skip", 1.0, indices=[4])
-    assert [e.transient_skip for e in venv.envs] == [5.0, 1.0, 5.0]
-    with pytest.raises(ValueError, match="same env object"):
-        env = flockenv.parallel_env(**SMALL)
-        SwarmVecEnv([lambda: env, lambda: env])
-    with pytest.raises(ValueError, match="obs_mode='flat'"):
-        SwarmVecEnv(n_envs=1, **SMALL, obs_mode="local", dtype="float64")
-
-
-def test_forwards_env_infos_and_rewards():
-    venv = small_venv(n_envs=2)
-    venv.reset()
-    _, rewards, _, infos = venv.step(np.full((8, 2), 0.3, dtype=np.float32))
-    for row, info in enumerate(infos):
-        for key in ("J_q", "d_a", "d_o", "reward_lattice", "n_neighbours", "t", "saturated", "summary_min_d_a"):
-            assert key in info
-        assert np.isclose(sum(info[key] for key in REWARD_INFO_KEYS), rewards[row], atol=1e-4)
-        assert info["t"] == pytest.approx(0.3)
-
-
-def test_seeding_reproducible_across_runs_and_distinct_across_copies():
-    a, b = small_venv(n_envs=3, seed=7).reset(), small_venv(n_envs=3, seed=7).reset()
-    assert np.array_equal(a, b)
-    assert not np.allclose(a[:4], a[4:8]) and not np.allclose(a[4:8], a[8:])
-    for k in range(3):  # copy k is the env reset with seed + k
-        obs, _ = flockenv.parallel_env(**SMALL).reset(seed=7 + k)
-        assert np.array_equal(a[4 * k:4 * (k + 1)], np.stack(list(obs.values())))
-    # seed() applies at the next reset, per copy, as SB3's VecEnv.seed does per env
-    venv = small_venv(n_envs=3, seed=None)
-    seeds = venv.seed(7)
-    assert len(seeds) == 12 and seeds[:4] == [7] * 4 and seeds[4] == 8
-    assert np.array_equal(venv.reset(), a)
-    assert not np.array_equal(small_venv(n_envs=3, seed=8).reset(), a)
-    # whole trajectories (with auto-resets) repeat with the same seed
-    runs = []
-    for _ in range(2):
-        venv = small_venv(n_envs=2, seed=3, max_steps=4)
-        venv.reset()
-        runs.append(np.stack([venv.step(zero_actions(venv))[0] for _ in range(10)]))
-    assert np.array_equal(runs[0], runs[1])
-
-
-def test_unseeded_clones_still_get_independent_episodes():
-    template = flockenv.parallel_env(**SMALL)
-    venv = SwarmVecEnv([lambda: copy.deepcopy(template) for _ in range(3)])  # identical RNG states
-    obs = venv.reset()
-    assert not np.allclose(obs[:4], obs[4:8]) and not np.allclose(obs[4:8], obs[8:])
-
-
-def test_time_limit_truncation_and_terminal_observation():
-    venv = small_venv(n_envs=2, seed=5, max_steps=3)
-    reference = flockenv.parallel_env(**SMALL, max_steps=3)
-    ref_obs, _ = reference.reset(seed=5)
-    venv.reset()
-    actions = np.full((8, 2), 0.2, dtype=np.float32)
-    total = np.zeros(4)
-    for step in range(3):
-        obs, rewards, dones, infos = venv.step(actions)
-        ref_obs, ref_rew, _, ref_trunc, ref_infos = reference.step({a: actions[0] for a in reference.agents})
-        total += [ref_rew[a] for a in reference.possible_agents]
-        assert dones.all() == (step == 2)
-    assert all(info["TimeLimit.truncated"] is True for info in infos)
-    terminal = np.stack([info["terminal_observation"] for info in infos[:4]])
-    assert np.array_equal(terminal, np.stack(list(ref_obs.values())))
-    summary = reference.episode_summary().as_dict()
-    assert {key[len("summary_"):]: ref_infos["robot_0"][key] for key in SUMMARY_INFO_KEYS} == {
-        k: v for k, v in summary.items() if k != "transient_skip"}
-    # the returned observation is the first of the next episode (the copy's RNG stream continues)
-    next_obs, _ = reference.reset()
-    assert np.array_equal(obs[:4], np.stack(list(next_obs.values())))
-    assert not np.array_equal(obs[:4], terminal)
-    # the terminal step's infos are kept (not replaced by the reset's), plus Monitor-style episode info
-    assert infos[0]["t"] == pytest.approx(0.9) and infos[0]["J_q"] == ref_infos["robot_0"]["J_q"]
-    for row, info in enumerate(infos[:4]):
-        assert info["episode"]["l"] == 3 and info["episode"]["r"] == pytest.approx(total[row])
-        assert info["episode_summary"] == summary
-        assert {k: info["episode"][k] for k in summary} == summary
-    assert venv.reset_infos[0]["t"] == 0.0
-
-
-def test_termination_is_a_done_without_time_limit_and_copies_run_independently():
-    far = np.array([[0, 0, 0, 0, 0], [7, 0, 0, 0, 0], [0, 7, 0, 0, 0], [7, 7, 0, 0, 0]], dtype=float)
-    close = far.copy()
-    close[1, :2] = (0.5, 0.0)  # robots 0 and 1 collide at once
-    reward = RewardConfig(terminate_on_collision=True)
-
-    def make(states):
-        return lambda: flockenv.parallel_env(scenario="free_flocking", n_agents=4, initial_states=states,
-                                             max_steps=5, reward=reward)
-
-    venv = SwarmVecEnv([make(close), make(far)], seed=0)
-    venv.reset()
-    _, _, dones, infos = venv.step(zero_actions(venv))
-    assert dones[:4].all() and not dones[4:].any()
-    assert all(info["TimeLimit.truncated"] is False for info in infos[:4])
-    assert all("terminal_observation" in info and info["episode"]["l"] == 1 for info in infos[:4])
-    assert all("terminal_observation" not in info for info in infos[4:])
-    for step in range(2, 6):  # copy 1 goes on to its time limit, copy 0 keeps restarting
-        _, _, dones, infos = venv.step(zero_actions(venv))
-        assert dones[:4].all() and dones[4:].all() == (step == 5)
-    assert all(info["TimeLimit.truncated"] is True and info["episode"]["l"] == 5 for info in infos[4:])
-    assert all(info["TimeLimit.truncated"] is False for info in infos[:4])
+# ---------------------------------------------------------------------- the SB3 adapter under SB3
 
 
 def test_sb3_algorithms_accept_seed_and_learn_reproducibly():
@@ -283,29 +154,14 @@ def test_learned_policy_beats_zero_and_random(tmp_path):
     assert learned > max(zero, random) + MARGIN, (learned, zero, random)
 
 
-def test_training_venv_batched_by_default_and_same_as_swarm_venv():
-    cfg = train_rl.TrainConfig(scenario="free_flocking", n_envs=2, n_agents=6, episode_steps=30)
-    kwargs = cfg.env_kwargs()
-    batched = train_rl.make_training_venv("auto", 2, 11, kwargs)
-    swarm = train_rl.make_training_venv("swarm", 2, 11, kwargs)
-    assert type(batched).__name__ == "BatchedFlockingEnv" and isinstance(swarm, SwarmVecEnv)
-    np.testing.assert_array_equal(batched.reset(), swarm.reset())
-    rng = np.random.default_rng(0)
-    for _ in range(35):  # past one auto-reset
-        actions = rng.uniform(-1.2, 1.2, (batched.num_envs, 2)).astype(np.float32)
-        (o1, r1, d1, _), (o2, r2, d2, _) = batched.step(actions), swarm.step(actions)
-        np.testing.assert_allclose(o1, o2, rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(r1, r2, rtol=1e-6, atol=1e-6)
-        np.testing.assert_array_equal(d1, d2)
-
-
-def test_training_venv_auto_falls_back_for_noise_and_batched_refuses_it():
-    kwargs = {"scenario": "free_flocking", "n_agents": 4, "position_noise": 0.1}
-    assert isinstance(train_rl.make_training_venv("auto", 1, 0, kwargs), SwarmVecEnv)
-    with pytest.raises(ValueError, match="noise"):
-        train_rl.make_training_venv("batched", 1, 0, kwargs)
-    with pytest.raises(ValueError, match="vec_env"):
-        train_rl.TrainConfig(vec_env="gpu")
+def test_training_venv_is_the_batched_env_with_every_option():
+    cfg = train_rl.TrainConfig(scenario="free_flocking", n_envs=2, n_agents=6, episode_steps=30,
+                               scenario_options={"position_noise": 0.1, "actuator_noise": 0.2})
+    venv = train_rl.make_venv(cfg, 6, 2, seed=11)
+    assert isinstance(venv.venv, BatchedFlockingEnv) and venv.num_envs == 12
+    assert venv.venv.settings.position_noise == 0.1 and venv.venv.settings.actuator_noise == 0.2
+    with pytest.raises(TypeError):
+        train_rl.TrainConfig(vec_env="swarm")  # the option is gone: one VecEnv for every setting
 
 
 def test_cli_has_one_option_per_config_field():

@@ -1,4 +1,4 @@
-"""sigma-map (eq. 8), proximity graph (Sec. 2.2), beta-agents (Sec. 3.3), look-ahead (eq. 17)."""
+"""sigma-map (eq. 8), beta-agents (eqs. 21-22), look-ahead (eq. 17), body frame: flockenv.geometry."""
 
 import math
 
@@ -8,9 +8,6 @@ import pytest
 from flockenv.geometry import (
     beta_agents,
     lookahead_reference,
-    nearest_neighbours,
-    neighbour_lists,
-    neighbour_pairs,
     rotate_to_body,
     sigma_map,
     sigma_map_gradient,
@@ -55,64 +52,6 @@ def test_sigma_map_gradient_matches_central_differences(eps):
         fd = np.array([(sigma_map(z + h * e, eps) - sigma_map(z - h * e, eps)) / (2 * h) for e in np.eye(2)])
         np.testing.assert_allclose(sigma_map_gradient(z, eps), fd, atol=1e-6)
     assert sigma_map_gradient(rng.normal(size=(5, 2)), eps).shape == (5, 2)
-
-
-def test_neighbour_pairs_distance_exactly_r_c_is_not_a_neighbour():
-    q = np.array([[0.0, 0.0], [8.4, 0.0], [0.0, 8.3999], [20.0, 20.0]])
-    i, j = neighbour_pairs(q, 8.4)
-    assert list(zip(i.tolist(), j.tolist(), strict=True)) == [(0, 2), (2, 0)]
-
-
-def test_neighbour_pairs_small_inputs():
-    for q in (np.zeros((0, 2)), np.zeros((1, 2))):
-        i, j = neighbour_pairs(q, 8.4)
-        assert len(i) == len(j) == 0
-    i, j = neighbour_pairs(np.array([[0.0, 0.0], [1.0, 0.0]]), 8.4)
-    assert i.tolist() == [0, 1] and j.tolist() == [1, 0]
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_neighbour_pairs_match_brute_force(seed):
-    n = 40 + 10 * seed
-    q = random_swarm(seed, n, 7.0 * math.sqrt(n))
-    q[1] = q[0] + [8.4, 0.0]  # one pair exactly at r_c
-    dist = brute_distances(q)
-    expect = {(a, b) for a in range(n) for b in range(n) if a != b and dist[a, b] < 8.4}
-    i, j = neighbour_pairs(q, 8.4)
-    assert set(zip(i.tolist(), j.tolist(), strict=True)) == expect
-    assert len(i) == len(expect)  # no duplicates
-    assert np.all(np.diff(i) >= 0)  # sorted by i
-    lists = neighbour_lists(n, i, j)
-    for a in range(n):
-        assert lists[a].tolist() == sorted(b for b in range(n) if (a, b) in expect)
-
-
-@pytest.mark.parametrize("k", [1, 3, 6, 50])
-def test_nearest_neighbours_match_brute_force(k):
-    n = 60
-    q = random_swarm(10 + k, n, 7.0 * math.sqrt(n))
-    q[1] = q[0] + [0.0, 8.4]  # exactly r_c: not a neighbour
-    dist = brute_distances(q)
-    idx, d = nearest_neighbours(q, 8.4, k)
-    assert idx.shape == d.shape == (n, k)
-    for a in range(n):
-        others = [b for b in np.argsort(dist[a], kind="stable") if b != a and dist[a, b] < 8.4][:k]
-        assert idx[a, :len(others)].tolist() == others
-        np.testing.assert_allclose(d[a, :len(others)], dist[a, others], rtol=1e-12)
-        assert np.all(idx[a, len(others):] == -1) and np.all(np.isinf(d[a, len(others):]))
-    assert 1 not in idx[0] and 0 not in idx[1]
-
-
-def test_nearest_neighbours_degenerate():
-    idx, d = nearest_neighbours(np.zeros((1, 2)), 8.4, 3)
-    assert idx.tolist() == [[-1, -1, -1]] and np.all(np.isinf(d))
-    idx, d = nearest_neighbours(np.zeros((3, 2)), 8.4, 0)
-    assert idx.shape == (3, 0)
-    # coincident agents are neighbours (distance 0 < r_c), never themselves
-    idx, d = nearest_neighbours(np.zeros((3, 2)), 8.4, 2)
-    for a in range(3):
-        assert sorted(idx[a].tolist()) == sorted(set(range(3)) - {a})
-    np.testing.assert_array_equal(d, 0.0)
 
 
 def test_beta_agents_projection():
@@ -175,3 +114,23 @@ def test_rotate_to_body():
     v = np.random.default_rng(5).normal(size=(6, 2))
     h = np.linspace(0, 3, 6)
     np.testing.assert_allclose(np.linalg.norm(rotate_to_body(v, h), axis=-1), np.linalg.norm(v, axis=-1))
+
+
+def test_beta_agents_and_lookahead_match_their_formulas():
+    q = np.random.default_rng(3).uniform(-19, 19, (30, 2))
+    obstacles = np.array([[3.0, 1.0, 2.0], [-6.0, 4.0, 1.5]])
+    points, dist = beta_agents(q, obstacles)
+    for o, (cx, cy, r) in enumerate(obstacles):
+        rel = q - [cx, cy]
+        norm = np.linalg.norm(rel, axis=1)
+        np.testing.assert_allclose(points[:, o], [cx, cy] + r * rel / norm[:, None], rtol=1e-14)
+        np.testing.assert_allclose(dist[:, o], norm - r, rtol=1e-14)
+    at_centre, _ = beta_agents(np.array([[3.0, 1.0]]), obstacles)
+    np.testing.assert_allclose(at_centre[0, 0], [5.0, 1.0])  # the +x boundary point
+    target = np.array([4.0, -2.0])
+    ref, tdist = lookahead_reference(q, target, 10.0, return_distance=True)
+    np.testing.assert_allclose(tdist, np.linalg.norm(target - q, axis=1), rtol=1e-14)
+    near = tdist <= 10.0
+    assert near.any() and (~near).any()
+    np.testing.assert_array_equal(ref[near], np.broadcast_to(target, q.shape)[near])  # eq. 17
+    np.testing.assert_allclose(np.linalg.norm(ref[~near] - q[~near], axis=1), 10.0)

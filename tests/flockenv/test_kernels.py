@@ -1,13 +1,14 @@
-"""flockenv.kernels: the compiled loops against numpy formulas, bit for bit where the docstrings say so."""
+"""flockenv._kernels: the compiled loops against numpy formulas, bit for bit where the docstrings say so."""
 
 import numpy as np
 import pytest
 
-from flockenv import features, kernels
+from flockenv import _kernels as kernels
+from flockenv import neighbours
 from flockenv.geometry import beta_agents, lookahead_reference
 from flockenv.rewards import INPUT_WEIGHTS, TERM_NAMES, RewardConfig
 
-kdtree = features.kdtree_neighbours
+kdtree = neighbours.kdtree_neighbours
 OBSTACLES = np.array([[3.0, 1.0, 2.0], [-6.0, 4.0, 1.5], [0.0, -7.0, 3.0]])
 
 
@@ -62,8 +63,8 @@ def test_grid_search_of_a_thinly_spread_swarm_falls_back_to_the_kd_tree(monkeypa
     q = swarms(1, 50, seed=1)
     q[0] = [1e9, -1e9]  # one robot far away: the grid would need about 1e16 cells
     calls = []
-    monkeypatch.setattr(features, "kdtree_neighbours", lambda *a: calls.append(a) or kdtree(*a))
-    got = features.grid_neighbours(q[None], 8.4, 6)
+    monkeypatch.setattr(neighbours, "kdtree_neighbours", lambda *a: calls.append(a) or kdtree(*a))
+    got = neighbours.grid_neighbours(q[None], 8.4, 6)
     assert calls
     np.testing.assert_array_equal(got.nb_idx, kernels.dense_graph(q, 50, 8.4, 6)[3])
 
@@ -82,17 +83,21 @@ def test_beta_and_target_are_the_geometry_formulas_bit_for_bit():
     q[0] = OBSTACLES[1, :2]  # a robot at an obstacle centre: the +x boundary point
     target = np.array([4.0, -2.0])
     q[1] = target + [1.0, 1.0]  # within d_l of the target: the reference is the target itself
-    points, dist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
+    dist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
     ref_points, ref_dist = beta_agents(q, OBSTACLES)
     ref_look, ref_tdist = lookahead_reference(q, target, 10.0, return_distance=True)
+    idx = np.tile(np.arange(3), (30, 1))
+    points = kernels.selected_beta_agents(q, OBSTACLES, idx, np.ones((30, 3), dtype=bool))
     np.testing.assert_array_equal(points, ref_points)
     np.testing.assert_array_equal(dist, ref_dist)
     np.testing.assert_array_equal(look, ref_look)
     np.testing.assert_array_equal(tdist, ref_tdist)
     np.testing.assert_array_equal(points[0, 1], [-4.5, 4.0])
     np.testing.assert_array_equal(look[1], target)
-    points, dist, _, tdist = kernels.beta_and_target(q, np.zeros((0, 3)), np.zeros(2), False, 10.0)
-    assert points.shape == (30, 0, 2) and dist.shape == (30, 0) and not tdist.any()
+    dist, _, tdist = kernels.beta_and_target(q, np.zeros((0, 3)), np.zeros(2), False, 10.0)
+    assert dist.shape == (30, 0) and not tdist.any()
+    masked = kernels.selected_beta_agents(q, OBSTACLES, idx, np.zeros((30, 3), dtype=bool))
+    assert masked.shape == (30, 3, 2) and not masked.any()
 
 
 @pytest.mark.parametrize("ko", [0, 1, 2, 3, 5])
@@ -137,14 +142,16 @@ def test_flat_observations_are_the_numpy_formulas_bit_for_bit():
     _, _, _, nb_idx, nb_dist, _, _ = kernels.dense_graph(q, n, 8.4, k)
     assert (nb_idx < 0).any() and (nb_idx >= 0).any()
     target = np.array([20.0, 5.0])
-    points, bdist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
-    args = (q, vel, c, s, own, nb_idx, nb_dist, points, bdist, look, tdist, 7.0, 4.2, 8.0, ko)
-    got = kernels.flat_observations(*args[:11], True, *args[11:])
-    ref = numpy_observations(*args)
+    bdist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
+    points, _ = beta_agents(q, OBSTACLES)
+    sensing = kernels.Sensing(q, vel, c, s, own, q, vel, nb_idx, bdist)
+    world = kernels.World(OBSTACLES, target, True, 7.0, 4.2, 10.0, 8.0, ko)
+    got = kernels.flat_observations(sensing, world)
+    ref = numpy_observations(q, vel, c, s, own, nb_idx, nb_dist, points, bdist, look, tdist, 7.0, 4.2, 8.0, ko)
     assert got.dtype == np.float32 and got.shape == (2 * n, 2 + 6 * k + 4 * ko + 4)
     assert (ref[:, 2 + 6 * k + 3::4][:, :ko] == 0).any()  # some obstacles undetected
     np.testing.assert_array_equal(got, ref)
-    no_target = kernels.flat_observations(*args[:11], False, *args[11:])
+    no_target = kernels.flat_observations(sensing, world._replace(with_target=False))
     assert not no_target[:, -4:].any()
 
 
@@ -156,13 +163,15 @@ def test_reward_table_matches_the_numpy_formulas():
     own, u = rng.normal(size=(n, 2)), rng.uniform(-1, 1, (n, 2))
     pair_i, pair_j, pair_dist, _, _, _, degree = kernels.dense_graph(q, n, 8.4, 6)
     target = np.array([30.0, 0.0])
-    _, bdist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
+    bdist, look, tdist = kernels.beta_and_target(q, OBSTACLES, target, True, 10.0)
     prev = tdist + rng.normal(size=n)
     eps, sigma = 0.1, lambda r: (np.sqrt(1 + 0.1**2 * r**2) - 1) / 0.1  # noqa: E731 - eq. 8
     w = RewardConfig(collision_radius=3.0)
     weights = np.array([getattr(w, name) for name in TERM_NAMES])
-    table, collided = kernels.reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, True, tdist, prev,
-                                           bdist, eps, sigma(7.0), sigma(4.2), 8.0, weights, 3.0, INPUT_WEIGHTS)
+    graph = kernels.Graph(pair_i, pair_j, pair_dist, degree)
+    step = kernels.StepOutcome(own, u, q, look, tdist, prev, bdist)
+    config = kernels.RewardWeights(weights, INPUT_WEIGHTS, 3.0, True, eps, sigma(7.0), sigma(4.2), 8.0)
+    table, collided = kernels.reward_table(graph, step, config)
     denom = np.maximum(degree, 1)
     near = np.where(bdist <= 8.0, np.maximum(sigma(4.2) - sigma(bdist), 0.0), 0.0)
     hits = np.bincount(pair_i, pair_dist < 3.0, minlength=n) + (bdist < 3.0).sum(axis=1)
@@ -181,6 +190,5 @@ def test_reward_table_matches_the_numpy_formulas():
     np.testing.assert_array_equal(collided, hits)
     for t, name in enumerate(TERM_NAMES):
         np.testing.assert_allclose(table[t], ref[name], rtol=1e-13, atol=1e-15, err_msg=name)
-    off = kernels.reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, False, tdist, prev, bdist, eps,
-                               sigma(7.0), sigma(4.2), 8.0, np.zeros(8), 3.0, INPUT_WEIGHTS)[0]
+    off = kernels.reward_table(graph, step, config._replace(weights=np.zeros(8), with_target=False))[0]
     assert not off.any()  # weight 0 (and no target): the term is 0

@@ -7,8 +7,9 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from flockenv import kernels, metrics
-from flockenv.geometry import neighbour_pairs
+from flockenv import _kernels as kernels
+from flockenv import metrics
+from flockenv.neighbours import neighbour_pairs
 from flockenv.scenarios import free_flocking, obstacles, paper_initial_states
 
 # three robots: |q_01| = 7, |q_02| = 8, |q_12| = sqrt(113) = 10.63 > r_c; robot 3 far away
@@ -116,18 +117,18 @@ def test_series_of_a_swarm_without_edges():
 
 
 def test_large_swarm_path_matches_dense_path(monkeypatch):
-    assert metrics._DENSE_MAX_AGENTS < 150
+    assert metrics.SERIES_DENSE_MAX_AGENTS < 150
     states = random_trajectory(1, 4, 150)
     states[2, 1, :2] = states[2, 0, :2] + [8.4, 0.0]  # a pair exactly at r_c
     kd = (metrics.lattice_irregularity_series(states, 7.0, 8.4), metrics.min_agent_distance_series(states, 8.4))
-    monkeypatch.setattr(metrics, "_DENSE_MAX_AGENTS", 10**6)
+    monkeypatch.setattr(metrics, "SERIES_DENSE_MAX_AGENTS", 10**6)
     dense = (metrics.lattice_irregularity_series(states, 7.0, 8.4), metrics.min_agent_distance_series(states, 8.4))
     for a, b in zip(kd, dense, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12)
     # and the other way round: a small swarm through the kd-tree path
     small = random_trajectory(2, 5, 12)
     dense_small = metrics.lattice_irregularity_series(small, 7.0, 8.4)
-    monkeypatch.setattr(metrics, "_DENSE_MAX_AGENTS", 0)
+    monkeypatch.setattr(metrics, "SERIES_DENSE_MAX_AGENTS", 0)
     np.testing.assert_allclose(metrics.lattice_irregularity_series(small, 7.0, 8.4), dense_small, rtol=1e-12)
 
 

@@ -1,43 +1,56 @@
 """BatchedFlockingEnv: equivalence with FlockingEnv, auto-reset, seeding, time limits, spaces, SB3."""
 
-import math
 
 import numpy as np
 import pytest
 
 import flockenv
-from flockenv.env import REWARD_INFO_KEYS, SUMMARY_INFO_KEYS
+from flockenv.env import INFO_KEYS, SWARM_INFO_KEYS
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import paper_initial_states
 from flockenv.vector import BatchedFlockingEnv
 
-SWARM_KEYS = ("t", "J_q", "d_a", "d_o", "n_edges", "centroid_to_target")
+SWARM_KEYS = SWARM_INFO_KEYS
 
 
 def stacked(observations, env):
+    """A FlockingEnv's per-agent observations as the batched env's rows (arrays or dicts of arrays)."""
+    first = observations[env.possible_agents[0]]
+    if isinstance(first, dict):
+        return {key: np.stack([observations[a][key] for a in env.possible_agents]) for key in first}
     return np.stack([observations[a] for a in env.possible_agents])
 
 
-def assert_same_value(a, b, what):
-    if isinstance(b, float) and math.isnan(b):
-        assert math.isnan(a), what
+def rows_of(obs, rows):
+    return {key: value[rows] for key, value in obs.items()} if isinstance(obs, dict) else obs[rows]
+
+
+def assert_same_observations(mine, ref):
+    """Bit for bit: the same arrays (or dicts of arrays), dtypes included."""
+    if isinstance(ref, dict):
+        assert list(mine) == list(ref)
+        for key in ref:
+            assert mine[key].dtype == ref[key].dtype, key
+            np.testing.assert_array_equal(mine[key], ref[key], err_msg=key)
     else:
-        assert a == pytest.approx(b, rel=1e-9, abs=1e-12), what
+        assert mine.dtype == ref.dtype
+        np.testing.assert_array_equal(mine, ref)
 
 
 END_KEYS = {"episode", "episode_summary", "terminal_observation", "TimeLimit.truncated"}  # Monitor-style, at ends
 
 
 def run_side_by_side(kw, n_envs, steps, seed=5, neighbour_search="auto", action_scale=1.5, block_rows=4096):
-    """Step a BatchedFlockingEnv and n_envs FlockingEnvs with the same actions; compare everything."""
+    """Step a BatchedFlockingEnv and n_envs FlockingEnvs (reset with seed + b) with the same actions: the same
+    observations, rewards, dones, infos and episode summaries, bit for bit."""
     venv = BatchedFlockingEnv(n_envs=n_envs, seed=seed, neighbour_search=neighbour_search, infos="full",
                               block_rows=block_rows, **kw)
     n = venv.n_agents
-    envs = [flockenv.parallel_env(**kw) for _ in range(n_envs)]
+    envs = [flockenv.parallel_env(neighbour_search=neighbour_search, **kw) for _ in range(n_envs)]
     obs = venv.reset()
     for b, env in enumerate(envs):
         ref, _ = env.reset(seed=seed + b)
-        np.testing.assert_array_equal(obs[b * n:(b + 1) * n], stacked(ref, env))
+        assert_same_observations(rows_of(obs, slice(b * n, (b + 1) * n)), stacked(ref, env))
     rng = np.random.default_rng(0)
     n_done = 0
     for _ in range(steps):
@@ -49,31 +62,26 @@ def run_side_by_side(kw, n_envs, steps, seed=5, neighbour_search="auto", action_
             done = any(term.values()) or any(trunc.values())
             assert (dones[rows] == done).all()
             ref_r = np.array([r[a] for a in env.possible_agents])
-            np.testing.assert_allclose(venv.last_rewards[rows], ref_r, rtol=1e-12, atol=1e-12)
-            np.testing.assert_allclose(rewards[rows], ref_r, rtol=1e-6, atol=1e-6)
-            final = np.stack([infos[k]["terminal_observation"] for k in range(b * n, (b + 1) * n)]) if done \
-                else obs[rows]
-            np.testing.assert_allclose(final, stacked(o, env), rtol=1e-6, atol=1e-6)
+            np.testing.assert_array_equal(venv.last_rewards[rows], ref_r)
+            np.testing.assert_array_equal(rewards[rows], ref_r.astype(np.float32))
+            if done:
+                final = infos[b * n:(b + 1) * n]
+                final = stacked({a: i["terminal_observation"] for a, i in zip(env.possible_agents, final,
+                                                                               strict=True)}, env)
+            else:
+                final = rows_of(obs, rows)
+            assert_same_observations(final, stacked(o, env))
             for k, agent in enumerate(env.possible_agents):
                 mine, ref = infos[b * n + k], inf[agent]
-                for key in SWARM_KEYS:
-                    assert_same_value(mine[key], ref[key], key)
-                assert set(mine) - END_KEYS == set(ref) - {"connected"} | {"copy_index", "agent_index"}
-                for name in REWARD_INFO_KEYS:
-                    assert mine[name] == pytest.approx(ref[name], rel=1e-9, abs=1e-12), name
-                for name in SUMMARY_INFO_KEYS:
-                    assert_same_value(mine[name], ref[name], name)
-                assert mine["saturated"] == ref["saturated"]
-                assert mine["saturation_count"] == ref["saturation_count"]
-                assert mine["n_neighbours"] == ref["n_neighbours"]
+                assert set(mine) - END_KEYS == set(ref) | {"copy_index", "agent_index"}
+                assert {key: mine[key] for key in ref} == ref  # the same numbers, bit for bit
             if done:
                 n_done += 1
                 first = infos[b * n]
                 assert first["TimeLimit.truncated"] == (any(trunc.values()) and not any(term.values()))
-                for key, value in env.episode_summary().as_dict().items():
-                    assert_same_value(first["episode_summary"][key], value, key)
+                assert first["episode_summary"] == env.episode_summary().as_dict()
                 ref_obs, _ = env.reset()  # the FlockingEnv continues its generator, as the swarm does
-                np.testing.assert_allclose(obs[rows], stacked(ref_obs, env), rtol=1e-6, atol=1e-6)
+                assert_same_observations(rows_of(obs, rows), stacked(ref_obs, env))
     return n_done
 
 
@@ -89,6 +97,15 @@ EQUIVALENCE = {
     "few-robots-padding": dict(scenario="free_flocking", n_agents=3, initial_states="random", max_steps=5,
                                max_neighbours=5, init_high=(6.0, 6.0)),
     "paper-states": dict(scenario="obstacles", max_steps=6, transient_skip=0.6),
+    "sensor-and-actuator-noise": dict(scenario="obstacles", n_agents=6, initial_states="random", max_steps=7,
+                                      init_low=(20.0, 20.0), init_high=(40.0, 40.0), position_noise=0.2,
+                                      state_noise=0.05, actuator_noise=0.3),
+    "local-float64-noisy": dict(scenario="obstacles", n_agents=6, initial_states="random", max_steps=7,
+                                init_low=(20.0, 20.0), init_high=(40.0, 40.0), obs_mode="local", dtype="float64",
+                                position_noise=0.2),
+    "local-float32-double-integrator": dict(scenario="free_flocking", n_agents=5, initial_states="random",
+                                            max_steps=6, obs_mode="local", dynamics="double_integrator",
+                                            init_high=(12.0, 12.0)),
 }
 
 
@@ -102,7 +119,7 @@ def test_same_obs_rewards_dones_infos_as_flocking_env(case, search):
 def test_same_as_flocking_env_block_by_block(block_rows):
     kw = EQUIVALENCE["obstacles-unicycle"]  # 6 robots: blocks of 1 swarm, or of 2 swarms and 1 swarm
     venv = BatchedFlockingEnv(n_envs=3, block_rows=block_rows, **kw)
-    assert len(venv._blocks) == (3 if block_rows == 1 else 2)
+    assert len(venv._core.blocks) == (3 if block_rows == 1 else 2)
     assert run_side_by_side(kw, n_envs=3, steps=16, block_rows=block_rows) > 0
 
 
@@ -170,7 +187,8 @@ def test_auto_reset_resets_only_the_finished_swarm():
         assert "terminal_observation" not in infos[r]
     assert not np.allclose(venv.states[1], crash)  # new random episode (options are used once)
     assert np.allclose(venv.states[0][:, :2], far[:, :2])  # the others go on
-    np.testing.assert_array_equal(obs[4:8], venv._observe(venv._x[4:8])[0])
+    single = flockenv.parallel_env(**{**kw, "initial_states": venv.states[1]})  # the new start, alone
+    np.testing.assert_array_equal(obs[4:8], stacked(single.reset()[0], single))
     assert not np.array_equal(obs[4:8], obs0[4:8])
 
 
@@ -287,15 +305,17 @@ def test_bad_actions_and_arguments():
     venv.step(big)
     assert venv.saturation_count.tolist() == [1, 0, 0, 0, 0, 0]
     with pytest.raises(ValueError, match="obs_mode"):
-        BatchedFlockingEnv(obs_mode="local", dtype="float64")
+        BatchedFlockingEnv(obs_mode="global")
     with pytest.raises(ValueError, match="n_envs"):
         BatchedFlockingEnv(n_envs=0)
     with pytest.raises(ValueError, match="neighbour_search"):
         BatchedFlockingEnv(neighbour_search="octree")
     with pytest.raises(TypeError, match="unknown scenario option"):
         BatchedFlockingEnv(n_envs=1, no_such_option=1)
-    with pytest.raises(ValueError, match="noise"):
-        BatchedFlockingEnv(n_envs=1, position_noise=0.1)
+    with pytest.raises(ValueError, match="position_noise"):
+        BatchedFlockingEnv(n_envs=1, position_noise=-0.1)
+    with pytest.raises(ValueError, match="render_mode"):
+        BatchedFlockingEnv(n_envs=1, render_mode="human")
 
 
 def test_reset_does_not_overwrite_handed_out_observations():
@@ -321,3 +341,41 @@ def test_ppo_smoke_run():
     assert {"r", "l", "t", "J_q_final"} <= set(model.ep_info_buffer[0])
     actions, _ = model.predict(venv.reset(), deterministic=True)
     assert actions.shape == (8, 2)
+
+
+def test_rows_infos_and_reproducible_runs():
+    """Row b * N + i is robot i of swarm b; full infos hold FlockingEnv's keys and the reward terms sum to the
+    reward; runs with auto-resets repeat with the same seed."""
+    kw = dict(scenario="free_flocking", n_agents=4, initial_states="random")
+    venv = BatchedFlockingEnv(n_envs=3, seed=0, infos="full", **kw)
+    obs = venv.reset()
+    assert obs.shape == (12, 50) and obs.dtype == np.float32 and all(venv.observation_space.contains(o) for o in obs)
+    actions = np.zeros((12, 2), dtype=np.float32)
+    actions[1 * 4 + 2] = (0.5, -0.25)  # robot 2 of swarm 1
+    obs, rewards, dones, infos = venv.step(actions)
+    assert rewards.dtype == np.float32 and dones.dtype == bool and not dones.any()
+    assert [(i["copy_index"], i["agent_index"]) for i in infos[3:6]] == [(0, 3), (1, 0), (1, 1)]
+    np.testing.assert_array_equal(venv._core.applied_inputs[6], (0.5, -0.25))
+    assert np.count_nonzero(venv._core.applied_inputs) == 2
+    for row, info in enumerate(infos):
+        assert set(INFO_KEYS) <= set(info) and info["t"] == pytest.approx(0.3)
+        assert np.isclose(sum(info[f"reward_{name}"] for name in TERM_NAMES), rewards[row], atol=1e-4)
+    runs = []
+    for _ in range(2):
+        venv = BatchedFlockingEnv(n_envs=2, seed=3, max_steps=4, position_noise=0.1, actuator_noise=0.1, **kw)
+        venv.reset()
+        runs.append(np.stack([venv.step(np.zeros((8, 2)))[0] for _ in range(10)]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_local_observations_are_dicts_of_rows():
+    venv = BatchedFlockingEnv(n_envs=2, seed=1, scenario="obstacles", n_agents=5, initial_states="random",
+                              obs_mode="local", dtype="float64", max_steps=2)
+    obs = venv.reset()
+    assert set(obs) == set(venv.observation_space.spaces)
+    assert obs["neighbour_states"].shape == (10, 4, 5) and obs["state"].dtype == np.float64
+    assert obs["neighbour_ids"].max() < 5  # robot indices within the swarm
+    obs, _, dones, infos = venv.step(np.zeros((10, 2)))
+    obs, _, dones, infos = venv.step(np.zeros((10, 2)))
+    assert dones.all() and set(infos[7]["terminal_observation"]) == set(obs)
+    assert venv.observation_space.contains({key: value[7] for key, value in obs.items()})

@@ -17,6 +17,8 @@ Robots are rows m = b * N + i of B swarms of N robots; neighbour indices are glo
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 
@@ -78,18 +80,12 @@ def dense_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
     return pair_i, pair_j, pair_dist, nb_idx, nb_dist, swarm_min, degree
 
 
-@_jit
-def grid_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
-    """:func:`dense_graph` from a uniform grid of cells of side r_c (a cell list): O(N) time and memory.
-
-    A neighbour (distance < r_c) lies in the robot's cell or one of the eight around it. The cells of all
-    swarms are numbered ``(b * nx + cx) * ny + cy`` and the robots sorted by cell (a counting sort), so
-    each robot finds its nine cells' robots directly (three runs of consecutive cells). Same outputs as
-    :func:`dense_graph`, bit for bit. Needs an array of B * nx * ny cell starts: the caller checks that
-    the swarm is not spread too thin.
-    """
+@_inline
+def _sort_into_cells(q, N, r_c):
+    """The cell (cx, cy) of side r_c of every robot, from the swarms' lowest corner, the grid's size
+    (nx, ny) and the robots sorted by cell ``(b * nx + cx) * ny + cy`` (a counting sort): the robots of
+    cell c are ``order[start[c]:start[c + 1]]``."""
     M = q.shape[0]
-    N = n_agents
     cx = np.empty(M, dtype=np.int64)
     cy = np.empty(M, dtype=np.int64)
     for m in range(M):
@@ -111,6 +107,22 @@ def grid_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
     for m in range(M):
         order[fill[cell[m]]] = m
         fill[cell[m]] += 1
+    return cx, cy, nx, ny, start, order
+
+
+@_jit
+def grid_graph(q: np.ndarray, n_agents: int, r_c: float, k: int):
+    """:func:`dense_graph` from a uniform grid of cells of side r_c (a cell list): O(N) time and memory.
+
+    A neighbour (distance < r_c) lies in the robot's cell or one of the eight around it. The cells of all
+    swarms are numbered ``(b * nx + cx) * ny + cy`` and the robots sorted by cell (a counting sort), so
+    each robot finds its nine cells' robots directly (three runs of consecutive cells). Same outputs as
+    :func:`dense_graph`, bit for bit. Needs an array of B * nx * ny cell starts: the caller checks that
+    the swarm is not spread too thin.
+    """
+    M = q.shape[0]
+    N = n_agents
+    cx, cy, nx, ny, start, order = _sort_into_cells(q, N, r_c)
     capacity = 0  # robots in the nine cells around each robot: at least its neighbours, so room for the edges
     for m in range(M):
         for ox in range(max(cx[m] - 1, 0), min(cx[m] + 2, nx)):
@@ -189,47 +201,52 @@ def n_components(n: int, i: np.ndarray, j: np.ndarray) -> int:
     return components
 
 
+@_inline
+def _beta_agent(qx, qy, cx, cy, r):
+    """The beta-agent of a robot at (qx, qy) on the obstacle (cx, cy, r) and its distance |q - q_o| - r
+    (eqs. 21-22): ``q_o + r (q - q_o) / |q - q_o|``, the +x boundary point for a robot at the centre."""
+    rx = qx - cx
+    ry = qy - cy
+    dc = np.sqrt(rx * rx + ry * ry)
+    if dc > 0:
+        ux, uy = rx / dc, ry / dc
+    else:
+        ux, uy = 1.0, 0.0
+    return ux * r + cx, uy * r + cy, dc - r
+
+
+@_inline
+def _lookahead(qx, qy, tx, ty, d_l):
+    """The look-ahead reference q^r of a robot at (qx, qy) for the target (tx, ty) (eq. 17) and |q_t - q|:
+    ``q + d_l (q_t - q) / |q_t - q|`` beyond d_l, else the target."""
+    rx = tx - qx
+    ry = ty - qy
+    dist = np.sqrt(rx * rx + ry * ry)
+    if dist > d_l:
+        return qx + d_l * rx / dist, qy + d_l * ry / dist, dist
+    return tx, ty, dist
+
+
 @_jit
 def beta_and_target(q: np.ndarray, obstacles: np.ndarray, target: np.ndarray, with_target: bool, d_l: float):
-    """beta-agents (eqs. 21-22) of every robot on every obstacle and the look-ahead reference (eq. 17).
+    """Distances of every robot to its beta-agent on every obstacle (eqs. 21-22) and the look-ahead
+    reference (eq. 17).
 
     ``obstacles`` (K, 3) rows (x, y, r); ``target`` (2,) (ignored unless ``with_target``). Returns the
-    beta-agents ``q_o + r_o (q - q_o) / |q - q_o|`` (M, K, 2) (the +x boundary point for a robot at a centre),
-    their distances ``|q - q_o| - r_o`` (M, K), the reference q^r (M, 2) (``q + d_l (q_r - q) / |q_r - q|``
-    beyond d_l, else q_r) and ``|q_r - q|`` (M,); the formulas of :func:`flockenv.geometry.beta_agents`
-    and :func:`flockenv.geometry.lookahead_reference`.
+    distances ``|q - q_o| - r_o`` (M, K), the reference q^r (M, 2) and ``|q_t - q|`` (M,): the formulas of
+    :func:`flockenv.geometry.beta_agents` and :func:`flockenv.geometry.lookahead_reference`.
     """
     M = q.shape[0]
     K = obstacles.shape[0]
-    points = np.empty((M, K, 2))
     beta_dist = np.empty((M, K))
     look = np.empty((M, 2))
     target_dist = np.zeros(M)
     for m in range(M):
         for o in range(K):
-            cx, cy, r = obstacles[o, 0], obstacles[o, 1], obstacles[o, 2]
-            rx = q[m, 0] - cx
-            ry = q[m, 1] - cy
-            dc = np.sqrt(rx * rx + ry * ry)
-            if dc > 0:
-                ux, uy = rx / dc, ry / dc
-            else:
-                ux, uy = 1.0, 0.0
-            points[m, o, 0] = ux * r + cx
-            points[m, o, 1] = uy * r + cy
-            beta_dist[m, o] = dc - r
+            _, _, beta_dist[m, o] = _beta_agent(q[m, 0], q[m, 1], obstacles[o, 0], obstacles[o, 1], obstacles[o, 2])
         if with_target:
-            rx = target[0] - q[m, 0]
-            ry = target[1] - q[m, 1]
-            dist = np.sqrt(rx * rx + ry * ry)
-            target_dist[m] = dist
-            if dist > d_l:
-                look[m, 0] = q[m, 0] + d_l * rx / dist
-                look[m, 1] = q[m, 1] + d_l * ry / dist
-            else:
-                look[m, 0] = target[0]
-                look[m, 1] = target[1]
-    return points, beta_dist, look, target_dist
+            look[m, 0], look[m, 1], target_dist[m] = _lookahead(q[m, 0], q[m, 1], target[0], target[1], d_l)
+    return beta_dist, look, target_dist
 
 
 @_jit
@@ -261,71 +278,172 @@ def nearest_beta_rows(beta_dist: np.ndarray, ko: int, r_beta: float):
 
 
 @_jit
-def flat_observations(q: np.ndarray, velocity: np.ndarray, cos: np.ndarray, sin: np.ndarray, own: np.ndarray,
-                      nb_idx: np.ndarray, nb_dist: np.ndarray, beta_points: np.ndarray, beta_dist: np.ndarray,
-                      look: np.ndarray, target_dist: np.ndarray, with_target: bool, d: float, d_beta: float,
-                      r_beta: float, ko: int) -> np.ndarray:
-    """The flat egocentric observation (M, 2 + 6k + 4ko + 4) float32 (``FlockingEnv``'s table).
-
-    World-frame vectors w are turned into the body frame as ``(w_x c + w_y s, w_y c - w_x s)``,
-    c, s the cosine and sine of the heading psi. ``own`` (M, 2) are the own-state features.
-    """
-    M, k = nb_idx.shape
-    K = beta_dist.shape[1]
-    out = np.zeros((M, 2 + 6 * k + 4 * ko + 4), dtype=np.float32)
-    ob_idx, ob_mask = nearest_beta_rows(beta_dist, ko, r_beta)
-    d_beta_scale = max(d_beta, 1e-9)
+def selected_beta_agents(q: np.ndarray, obstacles: np.ndarray, ob_idx: np.ndarray, ob_mask: np.ndarray) -> np.ndarray:
+    """The beta-agents (M, K_o, 2) (eqs. 21-22) of robots at ``q`` (M, 2) on their obstacles ``ob_idx``
+    (M, K_o) (:func:`nearest_beta_rows`), zeros where ``ob_mask`` is False."""
+    M, ko = ob_idx.shape
+    points = np.zeros((M, ko, 2))
     for m in range(M):
-        c, s = cos[m], sin[m]
-        qx, qy = q[m, 0], q[m, 1]
-        out[m, 0] = own[m, 0]
-        out[m, 1] = own[m, 1]
+        for n in range(ko):
+            if ob_mask[m, n]:
+                o = ob_idx[m, n]
+                points[m, n, 0], points[m, n, 1], _ = _beta_agent(q[m, 0], q[m, 1], obstacles[o, 0],
+                                                                  obstacles[o, 1], obstacles[o, 2])
+    return points
+
+
+class Sensing(NamedTuple):
+    """What every observer m of M senses (world frame): the arguments of :func:`flat_observations`.
+
+    Without sensor noise the sensed values are the true ones and ``nb_q`` is ``q`` itself.
+    """
+
+    q: np.ndarray
+    """(M, 2) own (sensed) positions."""
+    velocity: np.ndarray
+    """(M, 2) own world-frame velocities."""
+    cos: np.ndarray
+    """(M,) cosine of the own heading psi (the body frame)."""
+    sin: np.ndarray
+    """(M,) its sine."""
+    own: np.ndarray
+    """(M, 2) own-state features (v, omega; the double integrator's velocity)."""
+    nb_q: np.ndarray
+    """(S, 2) sensed positions of neighbours."""
+    nb_velocity: np.ndarray
+    """(S, 2) their sensed world-frame velocities."""
+    nb_src: np.ndarray
+    """(M, K) the row of ``nb_q`` of each observer's k-th nearest neighbour, -1 for none."""
+    beta_dist: np.ndarray
+    """(M, K_all) true beta-agent distances: which obstacles are sensed (eq. 21)."""
+
+
+class World(NamedTuple):
+    """The scenario's constants of an observation."""
+
+    obstacles: np.ndarray
+    """(K_all, 3) rows (x, y, r)."""
+    target: np.ndarray
+    """(2,) the gamma-agent (ignored without one)."""
+    with_target: bool
+    d: float
+    d_beta: float
+    d_l: float
+    r_beta: float
+    max_obstacles: int
+    """K_o, the beta-agents observed."""
+
+
+@_jit
+def flat_observations(sensed: Sensing, world: World) -> np.ndarray:
+    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table).
+
+    World-frame vectors w are turned into the body frame as ``(w_x c + w_y s, w_y c - w_x s)``. Neighbour
+    distances are those of the sensed positions; the K_o nearest detected obstacles (by the true distances)
+    give beta-agents (eqs. 21-22) and the target the look-ahead vector (eq. 17), both from the own sensed
+    position.
+    """
+    s = sensed
+    M, k = s.nb_src.shape
+    ko = world.max_obstacles
+    out = np.zeros((M, 2 + 6 * k + 4 * ko + 4), dtype=np.float32)
+    ob_idx, ob_mask = nearest_beta_rows(s.beta_dist, ko, world.r_beta)
+    d, d_beta_scale = world.d, max(world.d_beta, 1e-9)
+    obstacles = world.obstacles
+    for m in range(M):
+        c, sn = s.cos[m], s.sin[m]
+        qx, qy = s.q[m, 0], s.q[m, 1]
+        out[m, 0] = s.own[m, 0]
+        out[m, 1] = s.own[m, 1]
         for n in range(k):
-            j = nb_idx[m, n]
+            j = s.nb_src[m, n]
             if j < 0:
                 continue  # a missing neighbour: zeros, mask 0
             col = 2 + 6 * n
-            wx, wy = q[j, 0] - qx, q[j, 1] - qy
-            out[m, col] = wx * c + wy * s
-            out[m, col + 1] = wy * c - wx * s
-            wx, wy = velocity[j, 0] - velocity[m, 0], velocity[j, 1] - velocity[m, 1]
-            out[m, col + 2] = wx * c + wy * s
-            out[m, col + 3] = wy * c - wx * s
-            out[m, col + 4] = (nb_dist[m, n] - d) / d
+            wx, wy = s.nb_q[j, 0] - qx, s.nb_q[j, 1] - qy
+            out[m, col] = wx * c + wy * sn
+            out[m, col + 1] = wy * c - wx * sn
+            out[m, col + 4] = (np.sqrt(wx * wx + wy * wy) - d) / d
+            wx, wy = s.nb_velocity[j, 0] - s.velocity[m, 0], s.nb_velocity[j, 1] - s.velocity[m, 1]
+            out[m, col + 2] = wx * c + wy * sn
+            out[m, col + 3] = wy * c - wx * sn
             out[m, col + 5] = 1.0
-        if K:
-            for n in range(ko):
-                if not ob_mask[m, n]:
-                    continue  # undetected (or no such obstacle): zeros, mask 0
-                o = ob_idx[m, n]
-                col = 2 + 6 * k + 4 * n
-                wx, wy = beta_points[m, o, 0] - qx, beta_points[m, o, 1] - qy
-                out[m, col] = wx * c + wy * s
-                out[m, col + 1] = wy * c - wx * s
-                out[m, col + 2] = (beta_dist[m, o] - d_beta) / d_beta_scale
-                out[m, col + 3] = 1.0
-        if with_target:
+        for n in range(ko):
+            if not ob_mask[m, n]:
+                continue  # undetected (or no such obstacle): zeros, mask 0
+            o = ob_idx[m, n]
+            px, py, dist = _beta_agent(qx, qy, obstacles[o, 0], obstacles[o, 1], obstacles[o, 2])
+            col = 2 + 6 * k + 4 * n
+            wx, wy = px - qx, py - qy
+            out[m, col] = wx * c + wy * sn
+            out[m, col + 1] = wy * c - wx * sn
+            out[m, col + 2] = (dist - world.d_beta) / d_beta_scale
+            out[m, col + 3] = 1.0
+        if world.with_target:
+            lx, ly, dist = _lookahead(qx, qy, world.target[0], world.target[1], world.d_l)
             col = 2 + 6 * k + 4 * ko
-            wx, wy = look[m, 0] - qx, look[m, 1] - qy
-            out[m, col] = wx * c + wy * s
-            out[m, col + 1] = wy * c - wx * s
-            out[m, col + 2] = target_dist[m] / 100.0
+            wx, wy = lx - qx, ly - qy
+            out[m, col] = wx * c + wy * sn
+            out[m, col + 1] = wy * c - wx * sn
+            out[m, col + 2] = dist / 100.0
             out[m, col + 3] = 1.0
     return out
 
 
+class Graph(NamedTuple):
+    """The proximity graph E(q) of M robots: edges (i, j) sorted by (i, j), their lengths, the degrees."""
+
+    pair_i: np.ndarray
+    pair_j: np.ndarray
+    pair_dist: np.ndarray
+    degree: np.ndarray
+
+
+class StepOutcome(NamedTuple):
+    """What a step's rewards depend on, per robot (M rows)."""
+
+    own: np.ndarray
+    """(M, 2) own-state features after the step (v, omega)."""
+    u: np.ndarray
+    """(M, 2) applied inputs."""
+    q: np.ndarray
+    """(M, 2) positions after the step."""
+    look: np.ndarray
+    """(M, 2) look-ahead references (eq. 17) (ignored without a target)."""
+    target_dist: np.ndarray
+    """(M,) distances to the target after the step."""
+    target_dist_prev: np.ndarray
+    """(M,) distances to the target before the step."""
+    beta_dist: np.ndarray
+    """(M, K) beta-agent distances (eq. 21)."""
+
+
+class RewardWeights(NamedTuple):
+    """The constants of the reward: :class:`~flockenv.rewards.RewardConfig` and the scenario's."""
+
+    weights: np.ndarray
+    """(8,) the weights in :data:`~flockenv.rewards.TERM_NAMES` order (0: the term stays 0)."""
+    input_weights: np.ndarray
+    """(2,) diag(R) of the effort term."""
+    collision_radius: float
+    with_target: bool
+    epsilon: float
+    sigma_d: float
+    """sigma_eps(d) (eq. 9)."""
+    sigma_d_beta: float
+    """sigma_eps(d_beta)."""
+    r_beta: float
+
+
 @_jit
-def reward_table(pair_i: np.ndarray, pair_j: np.ndarray, pair_dist: np.ndarray, degree: np.ndarray,
-                 own: np.ndarray, u: np.ndarray, q: np.ndarray, look: np.ndarray, with_target: bool,
-                 target_dist: np.ndarray, target_dist_prev: np.ndarray, beta_dist: np.ndarray, epsilon: float,
-                 sigma_d: float, sigma_d_beta: float, r_beta: float, weights: np.ndarray, collision_radius: float,
-                 input_weights: np.ndarray):
+def reward_table(graph: Graph, step: StepOutcome, config: RewardWeights):
     """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,).
 
-    ``weights`` (8,) the weights of :class:`~flockenv.rewards.RewardConfig` in the same order; a term with
-    weight 0 stays 0. ``own`` (M, 2) the own-state features (v, omega). sigma_eps(z) = (sqrt(1 + eps^2
-    |z|^2) - 1) / eps (eq. 8), evaluated from the length |z|.
+    sigma_eps(z) = (sqrt(1 + eps^2 |z|^2) - 1) / eps (eq. 8), evaluated from the length |z|.
     """
+    pair_i, pair_j, pair_dist, degree = graph
+    own, u, q, look, target_dist, target_dist_prev, beta_dist = step
+    weights, input_weights, collision_radius, with_target, epsilon, sigma_d, sigma_d_beta, r_beta = config
     M = degree.shape[0]
     K = beta_dist.shape[1]
     w_lattice, w_isolation, w_goal, w_progress = weights[0], weights[1], weights[2], weights[3]

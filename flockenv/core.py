@@ -1,0 +1,305 @@
+"""The batched swarm core: B independent swarms of N robots as arrays, under both env adapters.
+
+:class:`SwarmCore` owns everything a step of the flocking env is made of, for B swarms at once
+(the shape of VMAS's batched world): the states (B N, n), one random generator per swarm (initial
+states, sensor and actuator noise), saturation and the dynamics (eq. 30), the step's
+:class:`Geometry` (proximity graph, beta-agents, look-ahead reference), the reward terms, the online
+episode statistics (:class:`~flockenv.metrics.RunningSummary`) and the flat or local observations.
+Rows are robots: row ``b * N + i`` is robot i of swarm b.
+
+:class:`~flockenv.env.FlockingEnv` is its PettingZoo adapter (B = 1: dicts, validation, infos,
+render) and :class:`~flockenv.vector.BatchedFlockingEnv` its SB3 ``VecEnv`` adapter; swarm b of a core
+gives what a core of one swarm gives from the same seed and actions, bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flockenv import _kernels, metrics
+from flockenv.neighbours import SEARCHES, Neighbours, concat_neighbours
+from flockenv.observations import SensorNoise, flat_observations, local_observations, sense
+from flockenv.rewards import TERM_NAMES, reward_terms
+from flockenv.scenarios import initial_states
+from flockenv.settings import SwarmSettings
+
+BLOCK_ROWS = 4096
+"""A step handles the swarms in blocks of about this many robots (rows): the arrays of a block stay in cache."""
+SWARM_INFO_KEYS = ("t", "J_q", "d_a", "d_o", "n_edges", "connected", "centroid_to_target")
+"""The swarm metrics (:meth:`SwarmCore.swarm_metrics`), in every agent's info."""
+SUMMARY_INFO_KEYS = tuple(f"summary_{name}" for name in
+                          ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final"))
+"""The :class:`~flockenv.metrics.EpisodeSummary` of the episode so far (Table 1's metrics at the last step)."""
+AGENT_INFO_KEYS = ("n_neighbours", "saturated", "saturation_count")
+"""Per-agent entries of the info."""
+REWARD_INFO_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
+"""The reward terms of :class:`~flockenv.rewards.RewardConfig`, one key each (their sum is the reward)."""
+INFO_KEYS = SWARM_INFO_KEYS + SUMMARY_INFO_KEYS + AGENT_INFO_KEYS + REWARD_INFO_KEYS
+"""Every key of ``infos="full"``, at every step and at reset: numbers only (bool, int or float)."""
+_NO_TARGET = np.zeros(2)
+
+
+@dataclass
+class Geometry:
+    """What a step's observations, rewards and metrics need of the true states of M robots, computed once.
+
+    ``q`` (M, 2) positions, ``nbrs`` the proximity graph and nearest neighbours (Sec. 2.2), ``beta_dist``
+    (M, K) the distances |q_io| to the beta-agents on every obstacle (eqs. 21-22), ``look`` (M, 2) the
+    look-ahead reference q^r (eq. 17) and ``target_dist`` (M,) |q_gamma - q| (None and zeros without a target).
+    """
+
+    q: np.ndarray
+    nbrs: Neighbours
+    beta_dist: np.ndarray
+    look: np.ndarray | None
+    target_dist: np.ndarray
+
+
+def swarm_geometry(settings: SwarmSettings, x: np.ndarray) -> Geometry:
+    """The :class:`Geometry` of the robots ``x`` (B N, n) of B whole swarms."""
+    sc, model = settings.scenario, settings.model
+    q = model.position(x)
+    nbrs = SEARCHES[settings.neighbour_search](q.reshape(-1, sc.n_agents, 2), sc.r_c, settings.max_neighbours)
+    target = sc.target_array
+    with_target = target is not None
+    beta_dist, look, target_dist = _kernels.beta_and_target(  # eqs. 21-22, 17
+        q, sc.obstacle_array, target if with_target else _NO_TARGET, with_target, float(sc.d_l))
+    return Geometry(q=q, nbrs=nbrs, beta_dist=beta_dist, look=look if with_target else None, target_dist=target_dist)
+
+
+class SwarmCore:
+    """B flocking swarms of N robots stepped as arrays (eq. 30); see the module docstring.
+
+    :param settings: the checked settings (:func:`flockenv.settings.make_settings`).
+    :param n_swarms: B.
+    :param block_rows: a step handles about this many robots at a time (cache-sized arrays).
+
+    Each swarm's generator (:attr:`generators`, set by the adapter) draws its initial states at
+    :meth:`reset`, its actuator noise and then its sensor noise at every :meth:`step`, in that order.
+    """
+
+    def __init__(self, settings: SwarmSettings, n_swarms: int = 1, block_rows: int = BLOCK_ROWS) -> None:
+        sc = settings.scenario
+        self.settings = settings
+        self.scenario, self.model = sc, settings.model
+        self.n_swarms, self.n_agents = int(n_swarms), sc.n_agents
+        B, N = self.n_swarms, self.n_agents
+        self.n_rows = M = B * N
+        self.obstacles, self.target = sc.obstacle_array, sc.target_array
+        self.u_max = np.asarray(sc.u_max, dtype=float)
+        self._u_low = -self.u_max
+        self.noise = SensorNoise(settings.position_noise, settings.state_noise)
+        per_block = max(1, int(block_rows) // N)  # swarms per block
+        self.blocks = [(slice(s * N, min(s + per_block, B) * N), slice(s, min(s + per_block, B)))
+                       for s in range(0, B, per_block)]
+        """(rows, swarms) of each block."""
+        self.swarm_of_row = np.repeat(np.arange(B), N)
+        self.max_steps = settings.max_steps
+        """Truncation step (an adapter may change it between episodes)."""
+        self.x = np.zeros((M, self.model.state_dim))
+        """States (B N, n)."""
+        self.generators: list[np.random.Generator | None] = [None] * B
+        """Each swarm's random generator (None: a fresh one at its next reset)."""
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.saturation_count = np.zeros(M, dtype=np.int64)
+        self.target_dist = np.zeros(M)
+        self.stats = metrics.RunningSummary(B, N, sc.dt, settings.transient_skip, sc.r_beta)
+        """The online episode statistics of every swarm (Table 1's metrics without a stored trajectory)."""
+        self.geometries: list[Geometry] | None = None
+        """The :class:`Geometry` of each block's current states (None until :meth:`geometry_of_blocks`)."""
+        self.observations: np.ndarray | dict[str, np.ndarray] | None = None
+        """The current observations: flat (B N, D) float32, or local columns (B N, ...); new arrays each step."""
+        self.rewards = np.zeros(M)
+        self.reward_terms = np.zeros((len(TERM_NAMES), M))
+        """The last step's reward terms (T, B N) in ``TERM_NAMES`` order."""
+        self.collided = np.zeros(M, dtype=bool)
+        self.applied_inputs = np.zeros((M, self.model.input_dim))
+        """The last step's inputs after actuator noise and saturation (B N, m)."""
+
+    # ------------------------------------------------------------------ episodes
+
+    def reset(self, swarms: np.ndarray, specs: list[Any] | None = None) -> None:
+        """New episodes for ``swarms`` (sorted indices): initial states from each one's generator (``specs``:
+        an initial-state spec per swarm, default the settings'), their geometry, statistics and observations."""
+        N, nx = self.n_agents, self.model.state_dim
+        everything = len(swarms) == self.n_swarms
+        for k, b in enumerate(swarms.tolist()):
+            if self.generators[b] is None:
+                self.generators[b] = np.random.default_rng()
+            spec = self.settings.initial_spec if specs is None or specs[k] is None else specs[k]
+            self.x[b * N:(b + 1) * N] = initial_states(self.scenario, spec, self.generators[b], nx)
+        rows = slice(0, self.n_rows) if everything else (swarms[:, None] * N + np.arange(N)).reshape(-1)
+        x = self.x[rows]
+        geo = swarm_geometry(self.settings, x)
+        if geo.beta_dist.size and (geo.beta_dist < 0).any():
+            # one fixed text, so that Python shows it once per place rather than at every reset of a long run
+            warnings.warn("robots start inside an obstacle (check initial_states, init_low and init_high)",
+                          stacklevel=3)
+        self.target_dist[rows] = geo.target_dist
+        self.steps[swarms] = 0
+        self.saturation_count[rows] = 0
+        self.stats.reset(swarms)
+        self._record_sample(swarms, geo)
+        obs = self._observe(x, geo, [self.generators[b] for b in swarms.tolist()])
+        if everything or self.observations is None:
+            self.observations = obs
+        elif isinstance(obs, dict):
+            for key, value in obs.items():
+                self.observations[key][rows] = value
+        else:
+            self.observations[rows] = obs
+        self.geometries = [geo] if everything and len(self.blocks) == 1 else None
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """One step of every swarm with the commanded inputs ``u`` (B N, m) (finite floats): actuator noise,
+        saturation to +-u_max, the dynamics (eq. 30), geometry, rewards, statistics and observations.
+        Returns which robots' inputs saturated (B N,) bool."""
+        if self.settings.actuator_noise > 0:  # the actuator adds noise, then saturates
+            u_applied = np.clip(u + self._actuator_noise(u.shape[1]), -self.u_max, self.u_max)
+            saturated = np.any(np.abs(u) > self.u_max, axis=1)
+        else:
+            u_applied = np.minimum(np.maximum(u, self._u_low), self.u_max)  # saturation (np.clip, fewer calls)
+            saturated = (u_applied != u).any(axis=1)
+        self.applied_inputs = u_applied
+        self.saturation_count += saturated
+        self.steps += 1
+        self.stats.add_inputs(u_applied)
+        if len(self.blocks) == 1:
+            self.x = self.model.step(self.x, u_applied)  # a new array: FlockingEnv's log keeps the old one
+            self.observations, self.rewards, self.reward_terms, self.collided, geo = self._advance(
+                self.blocks[0], self.x, u_applied)
+            self.geometries = [geo]
+        else:  # block by block (a loop over a few blocks of swarms, not over swarms): cache-sized arrays
+            self.rewards, self.reward_terms = np.empty(self.n_rows), np.empty((len(TERM_NAMES), self.n_rows))
+            self.collided = np.empty(self.n_rows, dtype=bool)
+            parts, geos = [], []
+            for block in self.blocks:
+                rows = block[0]
+                self.x[rows] = self.model.step(self.x[rows], u_applied[rows])
+                obs, self.rewards[rows], self.reward_terms[:, rows], self.collided[rows], geo = self._advance(
+                    block, self.x[rows], u_applied[rows])
+                parts.append(obs)
+                geos.append(geo)
+            self.observations = _concatenate(parts)
+            self.geometries = geos
+        return saturated
+
+    def episode_ends(self) -> tuple[np.ndarray, np.ndarray]:
+        """(terminated, truncated) (B,) of the swarms after the last step: a collision with
+        ``RewardConfig(terminate_on_collision=True)``, else the time limit."""
+        limit = self.steps >= self.max_steps
+        if not self.settings.reward.terminate_on_collision:
+            return np.zeros(self.n_swarms, dtype=bool), limit
+        if self.n_swarms == 1:
+            terminated = np.array([self.collided.any()])
+        else:
+            terminated = np.bincount(self.swarm_of_row, self.collided, minlength=self.n_swarms) > 0
+        return terminated, limit & ~terminated
+
+    # ------------------------------------------------------------------ metrics
+
+    def geometry_of_blocks(self) -> list[Geometry]:
+        """The :class:`Geometry` of each block's current states (computed now if a reset left it out)."""
+        if self.geometries is None:
+            self.geometries = [swarm_geometry(self.settings, self.x[rows]) for rows, _ in self.blocks]
+        return self.geometries
+
+    def neighbours(self) -> Neighbours:
+        """The proximity graph of every swarm's current states (rows of all swarms; each block's own
+        :class:`Geometry` counts rows from the block's first)."""
+        geos = self.geometry_of_blocks()
+        if len(geos) == 1:
+            return geos[0].nbrs
+        return concat_neighbours([geo.nbrs for geo in geos], [rows.start for rows, _ in self.blocks])
+
+    def lattice_irregularity(self) -> np.ndarray:
+        """J_q (eq. 31) of each swarm's current states (B,), inf without an edge."""
+        nbrs, N, d = self.neighbours(), self.n_agents, self.scenario.d
+        if self.n_swarms == 1:
+            return np.array([metrics.irregularity_of_distances(nbrs.pair_dist, d)])
+        ends = np.searchsorted(nbrs.pair_i, np.arange(1, self.n_swarms) * N)
+        return np.array([metrics.irregularity_of_distances(part, d) for part in np.split(nbrs.pair_dist, ends)])
+
+    def swarm_metrics(self, j_q: np.ndarray | None = None) -> dict[str, list]:
+        """The swarm metrics (:data:`SWARM_INFO_KEYS`) of each swarm's current states, as lists of B Python
+        numbers: t, J_q (eq. 31), d_a, d_o (eq. 21), n_edges (undirected), connected, centroid_to_target;
+        inf without an edge, a pair, a detected obstacle or a target (never NaN)."""
+        nbrs, N, B = self.neighbours(), self.n_agents, self.n_swarms
+        j_q = self.lattice_irregularity() if j_q is None else j_q
+        if B == 1:
+            n_edges = [len(nbrs.pair_i) // 2]
+            connected = [metrics.graph_is_connected(N, nbrs.pair_i, nbrs.pair_j)]
+        else:
+            n_edges = (np.bincount(nbrs.pair_i // N, minlength=B) // 2).tolist()
+            ends = np.searchsorted(nbrs.pair_i, np.arange(1, B) * N)
+            connected = [metrics.graph_is_connected(N, i - b * N, j - b * N) for b, (i, j) in
+                         enumerate(zip(np.split(nbrs.pair_i, ends), np.split(nbrs.pair_j, ends), strict=True))]
+        if self.target is not None:
+            centroid = (np.add.reduce(self.model.position(self.x).reshape(B, N, 2), axis=1) / N).tolist()
+            tx, ty = self.target.tolist()
+            centroid_to_target = [math.hypot(cx - tx, cy - ty) for cx, cy in centroid]
+        else:
+            centroid_to_target = [math.inf] * B
+        return {"t": (self.steps * self.scenario.dt).tolist(), "J_q": np.asarray(j_q, dtype=float).tolist(),
+                "d_a": self.stats.d_a.tolist(), "d_o": self.stats.d_o.tolist(), "n_edges": n_edges,
+                "connected": connected, "centroid_to_target": centroid_to_target}
+
+    def summaries(self, swarms: np.ndarray, j_q: np.ndarray | None = None) -> list[metrics.EpisodeSummary]:
+        """The :class:`~flockenv.metrics.EpisodeSummary` of each of ``swarms``' episode so far (J_q of all
+        swarms, ``j_q``, if known)."""
+        j_q = self.lattice_irregularity() if j_q is None else np.asarray(j_q)
+        return self.stats.summaries(swarms, self.steps[swarms], j_q[swarms])
+
+    # ------------------------------------------------------------------ internals
+
+    def _advance(self, block: tuple[slice, slice], x: np.ndarray, u: np.ndarray):
+        """Geometry, reward terms (T, rows), rewards, collisions, statistics and observations of the block's
+        new states ``x`` after the applied inputs ``u``."""
+        rows, swarms = block
+        geo = swarm_geometry(self.settings, x)
+        terms, collided = reward_terms(self.model, x, u, geo.nbrs, geo.q, geo.look, geo.target_dist,
+                                       self.target_dist[rows], geo.beta_dist, self.scenario, self.settings.reward)
+        self.target_dist[rows] = geo.target_dist
+        self._record_sample(swarms, geo)
+        obs = self._observe(x, geo, self.generators[swarms])
+        return obs, np.add.reduce(terms, axis=0), terms, collided > 0, geo
+
+    def _observe(self, x: np.ndarray, geo: Geometry, generators: list[np.random.Generator]):
+        """Observations of the robots ``x`` of some whole swarms (their generators draw the sensor noise)."""
+        s = self.settings
+        sensed = sense(x, geo.nbrs.nb_idx, self.noise, generators, self.n_agents)
+        if s.obs_mode == "flat":
+            return flat_observations(self.model, sensed, geo.beta_dist, self.obstacles, self.target, self.scenario,
+                                     s.max_obstacles)
+        return local_observations(self.model, sensed, geo.beta_dist, self.obstacles, self.target,
+                                  self.scenario.r_beta, s.max_obstacles, self.n_agents, s.dtype)
+
+    def _actuator_noise(self, m: int) -> np.ndarray:
+        """Gaussian actuator noise (B N, m), each swarm's from its generator."""
+        N, sigma = self.n_agents, self.settings.actuator_noise
+        if self.n_swarms == 1:
+            return self.generators[0].normal(0.0, sigma, (N, m))
+        return np.concatenate([rng.normal(0.0, sigma, (N, m)) for rng in self.generators])
+
+    def _record_sample(self, swarms: np.ndarray | slice, geo: Geometry) -> None:
+        """d_a and d_o (eq. 21: the nearest beta-agent, if within r_beta) of the new sample of ``swarms`` (the
+        swarms of ``geo``) into the running episode statistics."""
+        if self.n_swarms == 1:
+            bd = geo.beta_dist
+            d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else math.inf
+            self.stats.add_one(int(self.steps[0]), float(geo.nbrs.swarm_min[0]),
+                               d_o if d_o <= self.scenario.r_beta else math.inf)
+        else:
+            self.stats.add_sample(swarms, self.steps[swarms], geo.nbrs.swarm_min, geo.beta_dist)
+
+
+def _concatenate(parts: list[np.ndarray | dict[str, np.ndarray]]) -> np.ndarray | dict[str, np.ndarray]:
+    """The blocks' observations as one array (flat) or one dict of columns (local)."""
+    if isinstance(parts[0], dict):
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return np.concatenate(parts)
