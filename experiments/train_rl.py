@@ -384,29 +384,62 @@ def train(cfg: TrainConfig, out: Path) -> Path:
     import torch
 
     torch.set_num_threads(max(1, cfg.torch_threads))
-    tensorboard_log = None
-    if cfg.tensorboard:
-        try:
-            import tensorboard  # noqa: F401
-        except ImportError:
-            raise SystemExit("--tensorboard needs the tensorboard package (pip install tensorboard)") from None
-        tensorboard_log = str(out / "tensorboard")
-    stages = cfg.stages()
+    tensorboard_log = _tensorboard_folder(cfg, out)
     full_kwargs = cfg.env_kwargs()
-    probe = flockenv.parallel_env(**full_kwargs)
-    config = {**asdict(cfg), "name": cfg.name or cfg.algo, "dt": probe.dt, "stages": stages,
-              "env_kwargs": json_kwargs({**full_kwargs, "max_neighbours": probe.max_neighbours,
-                                         "max_obstacles": probe.max_obstacles}),
-              "obs_shape": list(probe.observation_space(probe.possible_agents[0]).shape)}
+    config = _run_config(cfg, full_kwargs)
     write_json(out / "config.json", config)
-
     formats = ["csv"] + (["stdout"] if cfg.verbose else []) + (["tensorboard"] if tensorboard_log else [])
     logger = configure(str(out), formats)
-    progress = TqdmCallback(cfg.total_timesteps, cfg.progress)
     evaluation = FlockingEvalCallback(full_kwargs, out, cfg.eval_freq, cfg.eval_episodes, seed=10_000 + cfg.seed)
+    start = time.perf_counter()
+    model, venv = _learn_stages(cfg, out, logger, evaluation, tensorboard_log)
+    wall = time.perf_counter() - start
+    if cfg.eval_freq > 0:
+        evaluation.evaluate()
+    model_path = out / "model.zip"
+    model.save(model_path)
+    venv.save(str(out / "vecnormalize.pkl"))
+    config["training"] = {"wall_time_s": wall, "timesteps": int(model.num_timesteps),
+                          "timesteps_per_s": model.num_timesteps / wall,
+                          "final_eval": evaluation.results[-1] if evaluation.results else None}
+    if cfg.final_eval_episodes > 0:
+        config["final_comparison"] = final_comparison(model_path, full_kwargs, cfg.final_eval_episodes,
+                                                      seed=20_000 + cfg.seed)
+    write_json(out / "config.json", config)
+    venv.close()
+    logger.close()  # flush and close progress.csv
+    return model_path
+
+
+def _tensorboard_folder(cfg: TrainConfig, out: Path) -> str | None:
+    """``out/tensorboard`` with ``--tensorboard`` (which needs the tensorboard package), else None."""
+    if not cfg.tensorboard:
+        return None
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        raise SystemExit("--tensorboard needs the tensorboard package (pip install tensorboard)") from None
+    return str(out / "tensorboard")
+
+
+def _run_config(cfg: TrainConfig, full_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """What ``config.json`` records before training: the settings, the stages, the env's kwargs (with the
+    observation slots it chose) and the observation shape."""
+    probe = flockenv.parallel_env(**full_kwargs)
+    return {**asdict(cfg), "name": cfg.name or cfg.algo, "dt": probe.dt, "stages": cfg.stages(),
+            "env_kwargs": json_kwargs({**full_kwargs, "max_neighbours": probe.max_neighbours,
+                                       "max_obstacles": probe.max_obstacles}),
+            "obs_shape": list(probe.observation_space(probe.possible_agents[0]).shape)}
+
+
+def _learn_stages(cfg: TrainConfig, out: Path, logger: Any, evaluation: FlockingEvalCallback,
+                  tensorboard_log: str | None) -> tuple[Any, VecNormalize]:
+    """One model trained through the curriculum's stages (one stage without it), each on a new VecEnv that
+    continues the previous one's normalisation statistics; returns the model and the last VecEnv."""
+    stages = cfg.stages()
+    progress = TqdmCallback(cfg.total_timesteps, cfg.progress)
     venv: VecNormalize | None = None
     model: Any = None
-    start = time.perf_counter()
     done = 0
     for k, (n, copies, steps) in enumerate(stages):
         previous = venv
@@ -429,22 +462,7 @@ def train(cfg: TrainConfig, out: Path) -> Path:
             model.lr_schedule = LinearSchedule(cfg.learning_rate, done / cfg.total_timesteps)
         model.learn(steps, callback=CallbackList(callbacks), reset_num_timesteps=k == 0, log_interval=1)
     progress.close()
-    wall = time.perf_counter() - start
-    if cfg.eval_freq > 0:
-        evaluation.evaluate()
-    model_path = out / "model.zip"
-    model.save(model_path)
-    venv.save(str(out / "vecnormalize.pkl"))
-    config["training"] = {"wall_time_s": wall, "timesteps": int(model.num_timesteps),
-                          "timesteps_per_s": model.num_timesteps / wall,
-                          "final_eval": evaluation.results[-1] if evaluation.results else None}
-    if cfg.final_eval_episodes > 0:
-        config["final_comparison"] = final_comparison(model_path, full_kwargs, cfg.final_eval_episodes,
-                                                      seed=20_000 + cfg.seed)
-    write_json(out / "config.json", config)
-    venv.close()
-    logger.close()  # flush and close progress.csv
-    return model_path
+    return model, venv
 
 
 def parse_value(text: str) -> Any:

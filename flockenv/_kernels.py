@@ -5,14 +5,18 @@ a call whatever the array's size (some 170 calls a step at N = 8), so the calls'
 the arithmetic, was the cost of a step. These kernels do the same arithmetic as plain loops over
 robots, compiled at their first call (about 5 s once; ``cache=True`` keeps the machine code in
 ``__pycache__`` for the next processes), so that a step costs what its arithmetic costs.
-:mod:`flockenv.features` calls them for ``FlockingEnv`` and ``BatchedFlockingEnv`` alike; the
+They are private: :mod:`flockenv.neighbours`, :mod:`flockenv.observations`, :mod:`flockenv.rewards`,
+:mod:`flockenv.metrics` and :mod:`flockenv.core` call them, with their arrays bundled in NamedTuples
+(:class:`Sensing`, :class:`World`, :class:`Graph`, :class:`StepOutcome`, :class:`RewardWeights`). The
 dynamics (eq. 30) stay in :mod:`flockenv.dynamics`, shared with the controllers.
 
 Every value is computed with the same operations in the same order as the numpy formulas of
 :mod:`flockenv.geometry` (bit for bit: ``tests/flockenv/test_kernels.py`` checks it), so the
 environment's observations do not depend on which of the two computed them.
 
-Robots are rows m = b * N + i of B swarms of N robots; neighbour indices are global rows.
+Robots are rows m = b * N + i of B swarms of N robots; neighbour indices are rows of the same arrays.
+The beta-agent (eqs. 21-22) and the look-ahead reference (eq. 17) are written once each
+(:func:`_beta_agent`, :func:`_lookahead`) and inlined where they are needed.
 """
 
 from __future__ import annotations
@@ -334,16 +338,26 @@ class World(NamedTuple):
     """K_o, the beta-agents observed."""
 
 
-@_jit
 def flat_observations(sensed: Sensing, world: World) -> np.ndarray:
-    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table).
+    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table):
+    :func:`_flat_observations` of the bundles' fields (a compiled function called with a NamedTuple pays
+    about a microsecond per call to type it, a flat argument list much less)."""
+    return _flat_observations(*sensed, *world)
+
+
+@_jit
+def _flat_observations(q, velocity, cos, sin, own, nb_q, nb_velocity, nb_src, beta_dist, obstacles, target,
+                       with_target, d, d_beta, d_l, r_beta, max_obstacles) -> np.ndarray:
+    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table), from the
+    fields of :class:`Sensing` and :class:`World` in their order.
 
     World-frame vectors w are turned into the body frame as ``(w_x c + w_y s, w_y c - w_x s)``. Neighbour
     distances are those of the sensed positions; the K_o nearest detected obstacles (by the true distances)
     give beta-agents (eqs. 21-22) and the target the look-ahead vector (eq. 17), both from the own sensed
     position.
     """
-    s = sensed
+    s = Sensing(q, velocity, cos, sin, own, nb_q, nb_velocity, nb_src, beta_dist)
+    world = World(obstacles, target, with_target, d, d_beta, d_l, r_beta, max_obstacles)
     M, k = s.nb_src.shape
     ko = world.max_obstacles
     out = np.zeros((M, 2 + 6 * k + 4 * ko + 4), dtype=np.float32)
@@ -435,15 +449,20 @@ class RewardWeights(NamedTuple):
     r_beta: float
 
 
+def reward_table(graph: Graph, step: StepOutcome, config: RewardWeights) -> tuple[np.ndarray, np.ndarray]:
+    """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,):
+    :func:`_reward_table` of the bundles' fields."""
+    return _reward_table(*graph, *step, *config)
+
+
 @_jit
-def reward_table(graph: Graph, step: StepOutcome, config: RewardWeights):
-    """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,).
+def _reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, target_dist, target_dist_prev, beta_dist,
+                  weights, input_weights, collision_radius, with_target, epsilon, sigma_d, sigma_d_beta, r_beta):
+    """The reward terms (8, M) and the collisions (M,) from the fields of :class:`Graph`, :class:`StepOutcome`
+    and :class:`RewardWeights` in their order.
 
     sigma_eps(z) = (sqrt(1 + eps^2 |z|^2) - 1) / eps (eq. 8), evaluated from the length |z|.
     """
-    pair_i, pair_j, pair_dist, degree = graph
-    own, u, q, look, target_dist, target_dist_prev, beta_dist = step
-    weights, input_weights, collision_radius, with_target, epsilon, sigma_d, sigma_d_beta, r_beta = config
     M = degree.shape[0]
     K = beta_dist.shape[1]
     w_lattice, w_isolation, w_goal, w_progress = weights[0], weights[1], weights[2], weights[3]

@@ -23,8 +23,8 @@ import numpy as np
 
 from flockenv import _kernels, metrics
 from flockenv.neighbours import SEARCHES, Neighbours, concat_neighbours
-from flockenv.observations import SensorNoise, flat_observations, local_observations, sense
-from flockenv.rewards import TERM_NAMES, reward_terms
+from flockenv.observations import SensorNoise, flat_observations, local_observations, observation_world, sense
+from flockenv.rewards import TERM_NAMES, reward_terms, reward_weights
 from flockenv.scenarios import initial_states
 from flockenv.settings import SwarmSettings
 
@@ -60,18 +60,6 @@ class Geometry:
     target_dist: np.ndarray
 
 
-def swarm_geometry(settings: SwarmSettings, x: np.ndarray) -> Geometry:
-    """The :class:`Geometry` of the robots ``x`` (B N, n) of B whole swarms."""
-    sc, model = settings.scenario, settings.model
-    q = model.position(x)
-    nbrs = SEARCHES[settings.neighbour_search](q.reshape(-1, sc.n_agents, 2), sc.r_c, settings.max_neighbours)
-    target = sc.target_array
-    with_target = target is not None
-    beta_dist, look, target_dist = _kernels.beta_and_target(  # eqs. 21-22, 17
-        q, sc.obstacle_array, target if with_target else _NO_TARGET, with_target, float(sc.d_l))
-    return Geometry(q=q, nbrs=nbrs, beta_dist=beta_dist, look=look if with_target else None, target_dist=target_dist)
-
-
 class SwarmCore:
     """B flocking swarms of N robots stepped as arrays (eq. 30); see the module docstring.
 
@@ -91,9 +79,12 @@ class SwarmCore:
         B, N = self.n_swarms, self.n_agents
         self.n_rows = M = B * N
         self.obstacles, self.target = sc.obstacle_array, sc.target_array
+        self._d_l = float(sc.d_l)
         self.u_max = np.asarray(sc.u_max, dtype=float)
         self._u_low = -self.u_max
         self.noise = SensorNoise(settings.position_noise, settings.state_noise)
+        self._world = observation_world(sc, settings.max_obstacles)
+        self._reward_weights = reward_weights(settings.reward, sc)
         per_block = max(1, int(block_rows) // N)  # swarms per block
         self.blocks = [(slice(s * N, min(s + per_block, B) * N), slice(s, min(s + per_block, B)))
                        for s in range(0, B, per_block)]
@@ -135,7 +126,7 @@ class SwarmCore:
             self.x[b * N:(b + 1) * N] = initial_states(self.scenario, spec, self.generators[b], nx)
         rows = slice(0, self.n_rows) if everything else (swarms[:, None] * N + np.arange(N)).reshape(-1)
         x = self.x[rows]
-        geo = swarm_geometry(self.settings, x)
+        geo = self._geometry(x)
         if geo.beta_dist.size and (geo.beta_dist < 0).any():
             # one fixed text, so that Python shows it once per place rather than at every reset of a long run
             warnings.warn("robots start inside an obstacle (check initial_states, init_low and init_high)",
@@ -201,58 +192,73 @@ class SwarmCore:
             terminated = np.bincount(self.swarm_of_row, self.collided, minlength=self.n_swarms) > 0
         return terminated, limit & ~terminated
 
+    def episode_end(self) -> tuple[bool, bool]:
+        """:meth:`episode_ends` of a single swarm (``n_swarms == 1``), as Python bools: the same rule, a few
+        microseconds less per step of a small swarm."""
+        terminated = bool(self.settings.reward.terminate_on_collision and self.collided.any())
+        return terminated, not terminated and int(self.steps[0]) >= self.max_steps
+
     # ------------------------------------------------------------------ metrics
 
     def geometry_of_blocks(self) -> list[Geometry]:
         """The :class:`Geometry` of each block's current states (computed now if a reset left it out)."""
         if self.geometries is None:
-            self.geometries = [swarm_geometry(self.settings, self.x[rows]) for rows, _ in self.blocks]
+            self.geometries = [self._geometry(self.x[rows]) for rows, _ in self.blocks]
         return self.geometries
 
     def neighbours(self) -> Neighbours:
         """The proximity graph of every swarm's current states (rows of all swarms; each block's own
         :class:`Geometry` counts rows from the block's first)."""
-        geos = self.geometry_of_blocks()
+        geos = self.geometries if self.geometries is not None else self.geometry_of_blocks()
         if len(geos) == 1:
             return geos[0].nbrs
         return concat_neighbours([geo.nbrs for geo in geos], [rows.start for rows, _ in self.blocks])
 
-    def lattice_irregularity(self) -> np.ndarray:
-        """J_q (eq. 31) of each swarm's current states (B,), inf without an edge."""
+    def lattice_irregularity(self) -> list[float]:
+        """J_q (eq. 31) of each swarm's current states (B floats), inf without an edge."""
         nbrs, N, d = self.neighbours(), self.n_agents, self.scenario.d
         if self.n_swarms == 1:
-            return np.array([metrics.irregularity_of_distances(nbrs.pair_dist, d)])
+            return [metrics.irregularity_of_distances(nbrs.pair_dist, d)]
         ends = np.searchsorted(nbrs.pair_i, np.arange(1, self.n_swarms) * N)
-        return np.array([metrics.irregularity_of_distances(part, d) for part in np.split(nbrs.pair_dist, ends)])
+        return [metrics.irregularity_of_distances(part, d) for part in np.split(nbrs.pair_dist, ends)]
 
-    def swarm_metrics(self, j_q: np.ndarray | None = None) -> dict[str, list]:
-        """The swarm metrics (:data:`SWARM_INFO_KEYS`) of each swarm's current states, as lists of B Python
-        numbers: t, J_q (eq. 31), d_a, d_o (eq. 21), n_edges (undirected), connected, centroid_to_target;
-        inf without an edge, a pair, a detected obstacle or a target (never NaN)."""
-        nbrs, N, B = self.neighbours(), self.n_agents, self.n_swarms
+    def swarm_metrics(self, j_q: list[float] | None = None, nbrs: Neighbours | None = None) -> list[dict[str, Any]]:
+        """The swarm metrics (:data:`SWARM_INFO_KEYS`) of each swarm's current states, one dict of Python numbers
+        per swarm: t, J_q (eq. 31; ``j_q`` if known), d_a, d_o (eq. 21), n_edges (undirected), connected,
+        centroid_to_target; inf without an edge, a pair, a detected obstacle or a target (never NaN). ``nbrs``:
+        :meth:`neighbours`, if known."""
+        N, B = self.n_agents, self.n_swarms
+        nbrs = self.neighbours() if nbrs is None else nbrs
         j_q = self.lattice_irregularity() if j_q is None else j_q
-        if B == 1:
-            n_edges = [len(nbrs.pair_i) // 2]
-            connected = [metrics.graph_is_connected(N, nbrs.pair_i, nbrs.pair_j)]
-        else:
-            n_edges = (np.bincount(nbrs.pair_i // N, minlength=B) // 2).tolist()
-            ends = np.searchsorted(nbrs.pair_i, np.arange(1, B) * N)
-            connected = [metrics.graph_is_connected(N, i - b * N, j - b * N) for b, (i, j) in
-                         enumerate(zip(np.split(nbrs.pair_i, ends), np.split(nbrs.pair_j, ends), strict=True))]
+        if B == 1:  # the same values from Python scalars (a few microseconds less per step of a small swarm)
+            if self.target is not None:
+                cx, cy = (np.add.reduce(self.model.position(self.x), axis=0) / N).tolist()
+                tx, ty = self.target.tolist()
+                centroid_to_target = math.hypot(cx - tx, cy - ty)
+            else:
+                centroid_to_target = math.inf
+            return [{"t": int(self.steps[0]) * self.scenario.dt, "J_q": j_q[0], "d_a": float(self.stats.d_a[0]),
+                     "d_o": float(self.stats.d_o[0]), "n_edges": len(nbrs.pair_i) // 2,
+                     "connected": metrics.graph_is_connected(N, nbrs.pair_i, nbrs.pair_j),
+                     "centroid_to_target": centroid_to_target}]
+        n_edges = (np.bincount(nbrs.pair_i // N, minlength=B) // 2).tolist()
+        ends = np.searchsorted(nbrs.pair_i, np.arange(1, B) * N)
+        connected = [metrics.graph_is_connected(N, i - b * N, j - b * N) for b, (i, j) in
+                     enumerate(zip(np.split(nbrs.pair_i, ends), np.split(nbrs.pair_j, ends), strict=True))]
         if self.target is not None:
             centroid = (np.add.reduce(self.model.position(self.x).reshape(B, N, 2), axis=1) / N).tolist()
             tx, ty = self.target.tolist()
             centroid_to_target = [math.hypot(cx - tx, cy - ty) for cx, cy in centroid]
         else:
             centroid_to_target = [math.inf] * B
-        return {"t": (self.steps * self.scenario.dt).tolist(), "J_q": np.asarray(j_q, dtype=float).tolist(),
-                "d_a": self.stats.d_a.tolist(), "d_o": self.stats.d_o.tolist(), "n_edges": n_edges,
-                "connected": connected, "centroid_to_target": centroid_to_target}
+        columns = ((self.steps * self.scenario.dt).tolist(), j_q, self.stats.d_a.tolist(), self.stats.d_o.tolist(),
+                   n_edges, connected, centroid_to_target)
+        return [dict(zip(SWARM_INFO_KEYS, row, strict=True)) for row in zip(*columns, strict=True)]
 
-    def summaries(self, swarms: np.ndarray, j_q: np.ndarray | None = None) -> list[metrics.EpisodeSummary]:
+    def summaries(self, swarms: np.ndarray, j_q: list[float] | None = None) -> list[metrics.EpisodeSummary]:
         """The :class:`~flockenv.metrics.EpisodeSummary` of each of ``swarms``' episode so far (J_q of all
         swarms, ``j_q``, if known)."""
-        j_q = self.lattice_irregularity() if j_q is None else np.asarray(j_q)
+        j_q = np.asarray(self.lattice_irregularity() if j_q is None else j_q)
         return self.stats.summaries(swarms, self.steps[swarms], j_q[swarms])
 
     # ------------------------------------------------------------------ internals
@@ -261,23 +267,35 @@ class SwarmCore:
         """Geometry, reward terms (T, rows), rewards, collisions, statistics and observations of the block's
         new states ``x`` after the applied inputs ``u``."""
         rows, swarms = block
-        geo = swarm_geometry(self.settings, x)
+        geo = self._geometry(x)
         terms, collided = reward_terms(self.model, x, u, geo.nbrs, geo.q, geo.look, geo.target_dist,
-                                       self.target_dist[rows], geo.beta_dist, self.scenario, self.settings.reward)
-        self.target_dist[rows] = geo.target_dist
+                                       self.target_dist[rows], geo.beta_dist, self._reward_weights)
+        if len(self.blocks) == 1:
+            self.target_dist = geo.target_dist  # a new array every step
+        else:
+            self.target_dist[rows] = geo.target_dist
         self._record_sample(swarms, geo)
         obs = self._observe(x, geo, self.generators[swarms])
         return obs, np.add.reduce(terms, axis=0), terms, collided > 0, geo
+
+    def _geometry(self, x: np.ndarray) -> Geometry:
+        """The :class:`Geometry` of the robots ``x`` (b N, n) of some whole swarms."""
+        s, model = self.settings, self.model
+        q = model.position(x)
+        nbrs = SEARCHES[s.neighbour_search](q.reshape(-1, self.n_agents, 2), self.scenario.r_c, s.max_neighbours)
+        with_target = self.target is not None
+        beta_dist, look, target_dist = _kernels.beta_and_target(  # eqs. 21-22, 17
+            q, self.obstacles, self.target if with_target else _NO_TARGET, with_target, self._d_l)
+        return Geometry(q=q, nbrs=nbrs, beta_dist=beta_dist, look=look if with_target else None,
+                        target_dist=target_dist)
 
     def _observe(self, x: np.ndarray, geo: Geometry, generators: list[np.random.Generator]):
         """Observations of the robots ``x`` of some whole swarms (their generators draw the sensor noise)."""
         s = self.settings
         sensed = sense(x, geo.nbrs.nb_idx, self.noise, generators, self.n_agents)
         if s.obs_mode == "flat":
-            return flat_observations(self.model, sensed, geo.beta_dist, self.obstacles, self.target, self.scenario,
-                                     s.max_obstacles)
-        return local_observations(self.model, sensed, geo.beta_dist, self.obstacles, self.target,
-                                  self.scenario.r_beta, s.max_obstacles, self.n_agents, s.dtype)
+            return flat_observations(self.model, sensed, geo.beta_dist, self._world)
+        return local_observations(self.model, sensed, geo.beta_dist, self._world, self.n_agents, s.dtype)
 
     def _actuator_noise(self, m: int) -> np.ndarray:
         """Gaussian actuator noise (B N, m), each swarm's from its generator."""
@@ -287,13 +305,10 @@ class SwarmCore:
         return np.concatenate([rng.normal(0.0, sigma, (N, m)) for rng in self.generators])
 
     def _record_sample(self, swarms: np.ndarray | slice, geo: Geometry) -> None:
-        """d_a and d_o (eq. 21: the nearest beta-agent, if within r_beta) of the new sample of ``swarms`` (the
-        swarms of ``geo``) into the running episode statistics."""
+        """The new sample of ``swarms`` (the swarms of ``geo``), its d_a and its beta-agent distances (which give
+        d_o, eq. 21), into the running episode statistics."""
         if self.n_swarms == 1:
-            bd = geo.beta_dist
-            d_o = float(np.minimum.reduce(bd, axis=None)) if bd.size else math.inf
-            self.stats.add_one(int(self.steps[0]), float(geo.nbrs.swarm_min[0]),
-                               d_o if d_o <= self.scenario.r_beta else math.inf)
+            self.stats.add_one(int(self.steps[0]), float(geo.nbrs.swarm_min[0]), geo.beta_dist)
         else:
             self.stats.add_sample(swarms, self.steps[swarms], geo.nbrs.swarm_min, geo.beta_dist)
 

@@ -23,6 +23,7 @@ from flockenv.core import (
     SwarmCore,
 )
 from flockenv.dynamics import Dynamics
+from flockenv.neighbours import Neighbours
 from flockenv.observations import NEIGHBOUR_FEATURES, OBSTACLE_FEATURES, TARGET_FEATURES
 from flockenv.render import SwarmRenderer
 from flockenv.rewards import TERM_NAMES, RewardConfig
@@ -261,7 +262,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             self._states_log.append(core.x)  # never written in place: each step makes a new array
             self._actions_log.append(core.applied_inputs)
             self._times_log.append(self._t)
-        terminated, truncated = (bool(flag[0]) for flag in core.episode_ends())
+        terminated, truncated = core.episode_end()
         observations = self._observation_dicts()
         infos = self._infos(saturated, core.reward_terms, last=terminated or truncated)
         agents = self.agents
@@ -409,9 +410,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
         rows = zip(*(list(v) for v in obs.values()), strict=True)
         return {a: dict(zip(keys, row, strict=True)) for a, row in zip(self.agents, rows, strict=True)}
 
-    def _swarm_infos(self) -> dict[str, Any]:
-        """The swarm metrics of the current states (every agent's info holds them)."""
-        return {key: values[0] for key, values in self._core.swarm_metrics(np.array([self._j_q()])).items()}
+    def _swarm_infos(self, nbrs: Neighbours | None = None) -> dict[str, Any]:
+        """The swarm metrics of the current states (every agent's info holds them); ``nbrs`` their graph."""
+        nbrs = self._core.neighbours() if nbrs is None else nbrs
+        return self._core.swarm_metrics([metrics.irregularity_of_distances(nbrs.pair_dist, self.scenario.d)], nbrs)[0]
 
     def _summary_infos(self, j_q: float) -> dict[str, float]:
         """The ``summary_*`` entries: the episode so far (:data:`SUMMARY_INFO_KEYS`)."""
@@ -423,9 +425,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
                 return {agent: {} for agent in self.agents}
             summary = self._summary_infos(self._j_q())
             return {agent: dict(summary) for agent in self.agents}
-        swarm = self._swarm_infos()
-        swarm.update(self._summary_infos(swarm["J_q"]))
         nbrs = self._core.neighbours()
+        swarm = self._swarm_infos(nbrs)
+        swarm.update(self._summary_infos(swarm["J_q"]))
         n = self.scenario.n_agents
         if terms is None:
             terms = np.zeros((len(TERM_NAMES), n))

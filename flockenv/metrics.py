@@ -264,9 +264,13 @@ class RunningSummary:
         self.first_near[swarms] = np.where(near & (first < 0), steps, first)
         self.last_near[swarms] = np.where(near, steps, self.last_near[swarms])
 
-    def add_one(self, step: int, d_a: float, d_o: float) -> None:
-        """:meth:`add_sample` for a single swarm (``n_swarms == 1``) from its d_a and d_o (eq. 21): the same
-        updates with Python scalars, a few microseconds less per step of a small swarm."""
+    def add_one(self, step: int, d_a: float, beta_dist: np.ndarray) -> None:
+        """:meth:`add_sample` for a single swarm (``n_swarms == 1``): the same d_o (eq. 21: the nearest
+        beta-agent, if within r_beta) and the same updates with Python scalars, a few microseconds less per
+        step of a small swarm."""
+        d_o = float(np.minimum.reduce(beta_dist, axis=None)) if beta_dist.size else math.inf
+        if d_o > self.r_beta:
+            d_o = math.inf
         self.d_a[0] = d_a
         self.d_o[0] = d_o
         if step * self.dt >= self.transient_skip and d_a < self.min_d_a[0]:

@@ -12,11 +12,13 @@ absolute world-frame values) are built from that.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from flockenv import _kernels
 from flockenv.dynamics import Dynamics
+from flockenv.scenarios import Scenario
 
 NEIGHBOUR_FEATURES = 6
 """Per neighbour in the flat observation: relative position (2), relative velocity (2), (|q_ij| - d)/d, mask."""
@@ -44,17 +46,15 @@ class SensorNoise:
         return self.position > 0 or self.state > 0
 
 
-@dataclass
-class Sensed:
-    """What M robots sense: their own states ``x`` (M, n) and their K nearest neighbours' ``x_nb``
-    (M, K, n) (rows of padding slots hold robot 0 of the array; ``nb_mask`` says which are real), the
-    neighbour indices within each swarm ``neighbour_ids`` (M, K) (-1 pads) and the K_o nearest detected
-    obstacles ``ob_idx``, ``ob_mask`` (M, K_o) (eq. 21). ``noisy``: whether ``x``, ``x_nb`` are measurements."""
+class Sensed(NamedTuple):
+    """What M robots sense: their own states ``x`` (M, n), their K nearest neighbours ``nb_idx`` (M, K)
+    (rows of ``x``, -1 pads) and, with noise, their measurements ``x_nb`` (M, K, n) of those neighbours
+    (padding slots hold a measurement of robot 0, unused). ``noisy``: whether ``x`` and ``x_nb`` are
+    measurements (without noise ``x_nb`` is None: the true states ``x[nb_idx]``)."""
 
     x: np.ndarray
     x_nb: np.ndarray | None
     nb_idx: np.ndarray
-    nb_mask: np.ndarray
     noisy: bool
 
 
@@ -63,10 +63,9 @@ def sense(x: np.ndarray, nb_idx: np.ndarray, noise: SensorNoise, generators: lis
     """What robots ``x`` (M, n) of ``len(generators)`` whole swarms sense of themselves and of their
     neighbours ``nb_idx`` (M, K) (rows of ``x``, -1 pads). With noise, swarm b's generator draws its robots'
     own noise (N, n), then their neighbours' (N, K, n): every robot measures each neighbour independently."""
-    nb_mask = nb_idx >= 0
-    if not noise:
-        return Sensed(x, None, nb_idx, nb_mask, noisy=False)
-    x_nb = x[np.where(nb_mask, nb_idx, 0)]
+    if not (noise.position > 0 or noise.state > 0):
+        return Sensed(x, None, nb_idx, False)
+    x_nb = x[np.where(nb_idx >= 0, nb_idx, 0)]
     own_noise, nb_noise = np.empty_like(x), np.empty_like(x_nb)
     N = n_agents
     for k, rng in enumerate(generators):
@@ -75,17 +74,23 @@ def sense(x: np.ndarray, nb_idx: np.ndarray, noise: SensorNoise, generators: lis
     for values in (own_noise, nb_noise):
         values[..., :2] *= noise.position
         values[..., 2:] *= noise.state
-    return Sensed(x + own_noise, x_nb + nb_noise, nb_idx, nb_mask, noisy=True)
+    return Sensed(x + own_noise, x_nb + nb_noise, nb_idx, True)
 
 
-def flat_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, obstacles: np.ndarray,
-                      target: np.ndarray | None, scenario, max_obstacles: int) -> np.ndarray:
+def observation_world(scenario: Scenario, max_obstacles: int) -> _kernels.World:
+    """The constants of :func:`flat_observations`: obstacles, target, d, d_beta, d_l, r_beta and K_o."""
+    target = scenario.target_array
+    return _kernels.World(scenario.obstacle_array, target if target is not None else _NO_TARGET, target is not None,
+                          float(scenario.d), float(scenario.d_beta), float(scenario.d_l), float(scenario.r_beta),
+                          int(max_obstacles))
+
+
+def flat_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, world: _kernels.World) -> np.ndarray:
     """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 of every robot (``FlockingEnv``'s table).
 
     :param sensed: what the robots sense (:func:`sense`).
     :param beta_dist: (M, K_all) true beta-agent distances (eq. 21): which obstacles are detected.
-    :param obstacles: (K_all, 3) rows (x, y, r); ``target`` (2,) or None.
-    :param max_obstacles: K_o, the number of nearest detected beta-agents observed.
+    :param world: the scenario's constants (:func:`observation_world`).
     """
     x = sensed.x
     q, velocity, heading = model.position(x), model.velocity(x), model.heading(x)
@@ -93,39 +98,38 @@ def flat_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, ob
         M, K, n = sensed.x_nb.shape
         x_nb = sensed.x_nb.reshape(M * K, n)
         nb_q, nb_velocity = model.position(x_nb), model.velocity(x_nb)
-        nb_src = np.where(sensed.nb_mask, np.arange(M * K).reshape(M, K), -1)
+        nb_src = np.where(sensed.nb_idx >= 0, np.arange(M * K).reshape(M, K), -1)
     else:
         nb_q, nb_velocity, nb_src = q, velocity, sensed.nb_idx
-    with_target = target is not None
-    sc = scenario
-    return _kernels.flat_observations(
-        _kernels.Sensing(q, velocity, np.cos(heading), np.sin(heading), model.body_features(x), nb_q, nb_velocity,
-                         nb_src, beta_dist),
-        _kernels.World(obstacles, target if with_target else _NO_TARGET, with_target, float(sc.d),
-                       float(sc.d_beta), float(sc.d_l), float(sc.r_beta), int(max_obstacles)))
+    return _kernels.flat_observations(_kernels.Sensing(q, velocity, np.cos(heading), np.sin(heading),
+                                                       model.body_features(x), nb_q, nb_velocity, nb_src, beta_dist),
+                                      world)
 
 
-def local_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, obstacles: np.ndarray,
-                       target: np.ndarray | None, r_beta: float, max_obstacles: int, n_agents: int,
+def local_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, world: _kernels.World, n_agents: int,
                        dtype: np.dtype) -> dict[str, np.ndarray]:
     """What each robot of Algorithm 1 senses, as whole-swarm columns (M, ...) (``FlockingEnv``'s ``Dict``):
     ``state``, ``neighbour_ids`` (within the swarm, -1 pads), ``neighbour_states``, ``neighbour_mask``,
     ``beta_points`` (eqs. 21-22, from the own sensed position), ``beta_mask``, ``target``, ``target_mask``.
     Every array is new (never a view of the env's)."""
-    x, nb_idx, nb_mask = sensed.x, sensed.nb_idx, sensed.nb_mask
+    x, nb_idx = sensed.x, sensed.nb_idx
+    nb_mask = nb_idx >= 0
     M = len(x)
     x_nb = sensed.x_nb if sensed.noisy else x[np.where(nb_mask, nb_idx, 0)]
-    ob_idx, ob_mask = _kernels.nearest_beta_rows(beta_dist, int(max_obstacles), float(r_beta))  # eq. 21
-    base = (np.arange(M) // n_agents * n_agents)[:, None]
-    has_target = target is not None
+    ob_idx, ob_mask = _kernels.nearest_beta_rows(beta_dist, world.max_obstacles, world.r_beta)  # eq. 21
+    if M == n_agents:  # one swarm: rows are robot indices
+        ids = nb_idx.copy()
+    else:
+        ids = np.where(nb_mask, nb_idx - (np.arange(M) // n_agents * n_agents)[:, None], -1)
+    has_target = world.with_target
     return {
         "state": x.astype(dtype),
-        "neighbour_ids": np.where(nb_mask, nb_idx - base, -1),
+        "neighbour_ids": ids,
         "neighbour_states": np.where(nb_mask[..., None], x_nb, 0.0).astype(dtype, copy=False),
         "neighbour_mask": nb_mask.astype(np.int8),
-        "beta_points": _kernels.selected_beta_agents(model.position(x), obstacles, ob_idx, ob_mask)
+        "beta_points": _kernels.selected_beta_agents(model.position(x), world.obstacles, ob_idx, ob_mask)
         .astype(dtype, copy=False),
         "beta_mask": ob_mask.astype(np.int8),
-        "target": np.tile(target if has_target else np.zeros(2), (M, 1)).astype(dtype, copy=False),
+        "target": np.broadcast_to(world.target, (M, 2)).astype(dtype),  # zeros without a target
         "target_mask": np.full((M, 1), has_target, dtype=np.int8),
     }

@@ -6,7 +6,6 @@ All terms are <= 0 except ``progress``.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -62,30 +61,28 @@ TERM_NAMES = ("lattice", "isolation", "goal", "progress", "alignment", "obstacle
 
 def reward_terms(model: Dynamics, x: np.ndarray, u: np.ndarray, nbrs: Neighbours, q: np.ndarray,
                  look: np.ndarray | None, target_dist: np.ndarray, target_dist_prev: np.ndarray,
-                 beta_dist: np.ndarray, scenario: Scenario, config: RewardConfig) -> tuple[np.ndarray, np.ndarray]:
+                 beta_dist: np.ndarray, weights: _kernels.RewardWeights) -> tuple[np.ndarray, np.ndarray]:
     """Every term of :class:`RewardConfig` for M robots as a table (T, M) and the collision count (M,).
 
     Row t of the table is term :data:`TERM_NAMES` [t] of every robot (0 when its weight is 0); the reward is
     the table's column sum. ``x``, ``q`` the states and positions after the step, ``u`` (M, m) the applied
-    (saturated) inputs, ``nbrs`` the proximity graph after it, ``look`` the look-ahead references (eq. 17)
+    (saturated) float inputs, ``nbrs`` the proximity graph after it, ``look`` the look-ahead references (eq. 17)
     (None without a target), ``target_dist`` and ``target_dist_prev`` the distances to the target after and
-    before the step, ``beta_dist`` (M, K) the beta-agent distances (eq. 21).
+    before the step, ``beta_dist`` (M, K) the beta-agent distances (eq. 21), ``weights`` the constants of
+    :func:`reward_weights`.
     """
-    sc = scenario
     graph = _kernels.Graph(nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist, nbrs.degree)
-    step = _kernels.StepOutcome(model.body_features(x), np.asarray(u, dtype=float), q, look if look is not None else q,
-                                target_dist, np.asarray(target_dist_prev, dtype=float), beta_dist)
-    return _kernels.reward_table(graph, step, _reward_weights(config, sc.epsilon, sc.d, sc.d_beta, sc.r_beta,
-                                                              look is not None))
+    step = _kernels.StepOutcome(model.body_features(x), u, q, look if look is not None else q, target_dist,
+                                target_dist_prev, beta_dist)
+    return _kernels.reward_table(graph, step, weights)
 
 
-@functools.lru_cache(maxsize=16)
-def _reward_weights(config: RewardConfig, epsilon: float, d: float, d_beta: float, r_beta: float,
-                    with_target: bool) -> _kernels.RewardWeights:
-    """The constants of :func:`reward_terms` (cached): weights in :data:`TERM_NAMES` order, sigma_eps(d) and
-    sigma_eps(d_beta) (eqs. 8-9)."""
+def reward_weights(config: RewardConfig, scenario: Scenario) -> _kernels.RewardWeights:
+    """The constants of :func:`reward_terms`: the weights in :data:`TERM_NAMES` order, diag(R), sigma_eps(d)
+    and sigma_eps(d_beta) (eqs. 8-9) and the scenario's epsilon, r_beta and whether it has a target."""
+    sc = scenario
     weights = np.array([getattr(config, name) for name in TERM_NAMES], dtype=float)
     weights.flags.writeable = False
-    return _kernels.RewardWeights(weights, INPUT_WEIGHTS, float(config.collision_radius), bool(with_target),
-                                  float(epsilon), float(sigma_map_scalar(d, epsilon)),
-                                  float(sigma_map_scalar(d_beta, epsilon)), float(r_beta))
+    return _kernels.RewardWeights(weights, INPUT_WEIGHTS, float(config.collision_radius), sc.target is not None,
+                                  float(sc.epsilon), float(sigma_map_scalar(sc.d, sc.epsilon)),
+                                  float(sigma_map_scalar(sc.d_beta, sc.epsilon)), float(sc.r_beta))

@@ -276,7 +276,8 @@ class BatchedFlockingEnv(VecEnv):
         """``FlockingEnv``'s swarm infos of the current states as (B,) arrays: t, J_q (eq. 31, inf
         without an edge), d_a, d_o (inf without a pair), n_edges, connected, centroid_to_target (inf without
         a target)."""
-        return {key: np.asarray(value) for key, value in self._core.swarm_metrics().items()}
+        per_swarm = self._core.swarm_metrics()
+        return {key: np.array([swarm[key] for swarm in per_swarm]) for key in SWARM_INFO_KEYS}
 
     def episode_summaries(self, swarms: Sequence[int] | np.ndarray | None = None) -> list[dict[str, float]]:
         """The :class:`~flockenv.metrics.EpisodeSummary` of each swarm's episode so far, as dicts."""
@@ -335,11 +336,9 @@ class BatchedFlockingEnv(VecEnv):
         ``copy_index`` and ``agent_index``."""
         core, N = self._core, self.n_agents
         j_q = core.lattice_irregularity()
-        swarm = core.swarm_metrics(j_q)
-        summaries = [s.as_dict() for s in core.summaries(np.arange(self.n_swarms), j_q)]
-        per_swarm = [{**{key: swarm[key][b] for key in SWARM_INFO_KEYS},
-                      **{key: summaries[b][key[len("summary_"):]] for key in SUMMARY_INFO_KEYS}}
-                     for b in range(self.n_swarms)]
+        summaries = core.summaries(np.arange(self.n_swarms), j_q)
+        per_swarm = [{**swarm, **{key: getattr(summary, key[len("summary_"):]) for key in SUMMARY_INFO_KEYS}}
+                     for swarm, summary in zip(core.swarm_metrics(j_q), summaries, strict=True)]
         degree = core.neighbours().degree.tolist()
         rows = zip(degree, saturated.tolist(), core.saturation_count.tolist(), *core.reward_terms.tolist(),
                    strict=True)

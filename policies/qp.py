@@ -155,9 +155,21 @@ class ClarabelQP:
         self.layout = L = layout
         self.weights = weights
         self.u_max = np.asarray(u_max, dtype=float)
-        H, n, m, V, W = L.H, L.n, L.m, L.V, L.W
         self._pa = tuple(np.argwhere(pattern_A).T)  # structural nonzeros of df/dx
         self._pb = tuple(np.argwhere(pattern_B).T)
+        self.full_hessian = bool(full_hessian)
+        self._compile_constraints(*self._constraint_entries())
+        self._w_x = np.tile(weights.W, L.H)
+        self._hessian_pattern(dense_state_hessian)
+        self.cones = [clarabel.ZeroConeT(L.n_eq), clarabel.NonnegativeConeT(self.n_rows - L.n_eq)]
+        self.settings = settings if settings is not None else default_settings()
+        self._solver: clarabel.DefaultSolver | None = None
+
+    def _constraint_entries(self) -> tuple[list, list, list, dict[str, np.ndarray]]:
+        """The entries of A block by block: rows, columns and template values of each block, and each block's
+        positions in their concatenation; sets ``n_rows``."""
+        L = self.layout
+        H, n, m, V, W = L.H, L.n, L.m, L.V, L.W
         rows, cols, vals, blocks = [], [], [], {}
 
         def add(name, r, c, v):
@@ -198,12 +210,16 @@ class ClarabelQP:
         add("box+", r0 + np.arange(nu), np.arange(nu), 1.0)  # u <= u_max        (16)
         add("box-", r0 + nu + np.arange(nu), np.arange(nu), -1.0)  # -u <= u_max
         r0 += 2 * nu
-        self.full_hessian = bool(full_hessian)
-        n_slack = L.n_var - L.sm0
-        if full_hessian:  # -s <= 0                                                 (14.d), (28.e-f)
+        if self.full_hessian:  # -s <= 0                                            (14.d), (28.e-f)
+            n_slack = L.n_var - L.sm0
             add("slack", r0 + np.arange(n_slack), L.sm0 + np.arange(n_slack), -1.0)
             r0 += n_slack
         self.n_rows = r0
+        return rows, cols, vals, blocks
+
+    def _compile_constraints(self, rows: list, cols: list, vals: list, blocks: dict[str, np.ndarray]) -> None:
+        """A's CSC structure and template values, each block's CSC positions and the template of b."""
+        L = self.layout
         rows_a, cols_a, vals_a = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
         order = np.lexsort((rows_a, cols_a))  # CSC order: by column, then row
         csc_pos = np.empty(len(order), dtype=np.int64)
@@ -214,10 +230,16 @@ class ClarabelQP:
         self._indptr, self._indices = A0.indptr, A0.indices
         self._a_template = vals_a[order]
         self._pos = {name: csc_pos[idx] for name, idx in blocks.items()}
-        self._b_template = np.concatenate([np.zeros(L.n_eq + L.n_nonlinear_ineq), np.tile(self.u_max, 2 * H),
-                                           np.zeros(n_slack if full_hessian else 0)])
-        self._w_x = np.tile(weights.W, H)
-        if full_hessian:  # the whole upper triangle, in CSC order (column by column, rows 0..column)
+        n_slack = L.n_var - L.sm0
+        self._b_template = np.concatenate([np.zeros(L.n_eq + L.n_nonlinear_ineq), np.tile(self.u_max, 2 * L.H),
+                                           np.zeros(n_slack if self.full_hessian else 0)])
+
+    def _hessian_pattern(self, dense_state_hessian: bool) -> None:
+        """P's structure: the whole upper triangle (``full_hessian``) or the cost's; with ``dense_state_hessian``
+        the CSC positions of the upper triangles of the H state blocks."""
+        L = self.layout
+        n = L.n
+        if self.full_hessian:  # the whole upper triangle, in CSC order (column by column, rows 0..column)
             cols, rows = np.tril_indices(L.n_var)
             self._full = (rows, cols)
             self.P = sparse.csc_matrix((np.eye(L.n_var)[rows, cols], (rows, cols)), shape=(L.n_var, L.n_var))
@@ -230,11 +252,8 @@ class ClarabelQP:
             pos = {(csc.indices[k], col): k for col in range(csc.shape[1])
                    for k in range(csc.indptr[col], csc.indptr[col + 1])}
             self._p_pos = np.array([[pos[(L.x0 + ell * n + a, L.x0 + ell * n + b)] for a, b in zip(iu, ju, strict=True)]
-                                    for ell in range(H)])
+                                    for ell in range(L.H)])
             self._triu = (iu, ju)
-        self.cones = [clarabel.ZeroConeT(L.n_eq), clarabel.NonnegativeConeT(self.n_rows - L.n_eq)]
-        self.settings = settings if settings is not None else default_settings()
-        self._solver: clarabel.DefaultSolver | None = None
 
     def _hessian(self, dense_state_hessian: bool = False) -> sparse.csc_matrix:
         """P of 1/2 z' P z + q' z (upper triangle): twice the diagonal cost weights (cost is x' M x, Sec. 2.1).

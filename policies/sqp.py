@@ -452,22 +452,30 @@ class NLDMPFProblem:
             # slack is only determined to about sqrt(QP tolerance), a floor of ~1e-6
             norm = np.maximum(np.abs(step.U).max(axis=(1, 2)), np.abs(step.X).max(axis=(1, 2)))
             norms.append(norm)
-            if settings.line_search and active.any():
-                if settings.merit == "powell":  # Han-Powell weights r_i = max(|l_i|, (r_i + |l_i|) / 2)
-                    penalties = {k: np.maximum(np.abs(duals[k]), 0.5 * (r + np.abs(duals[k]))) for k, r in
-                                 (self.initial_penalties(probs, it, lin) if penalties is None else penalties).items()}
-                else:
-                    mu = np.maximum(mu, 1.1 * lam + 1e-6)
-                alpha, current = self._armijo(probs, it, step, active, settings, current, mu, penalties)
-                it = it.axpy(alpha, step)
-            else:
-                it = it.axpy(active.astype(float), step)
-                current = self.evaluate(probs, it)
+            it, current, mu, penalties = self._take_step(probs, it, step, lin, active, settings, current, lam,
+                                                         mu, penalties, duals)
             if settings.tol is not None:
                 done = active & (norm <= settings.tol) & (current[2] <= settings.tol)
                 converged |= done
                 active &= ~done
         return SQPResult(it, iterations, converged, failed, qp_failures, norms)
+
+    def _take_step(self, probs: LocalProblems, it: Iterate, step: Iterate, lin: dict[str, np.ndarray],
+                   active: np.ndarray, settings: SQPSettings, current: tuple, lam: np.ndarray, mu: np.ndarray,
+                   penalties: dict[str, np.ndarray] | None, duals: dict[str, np.ndarray] | None):
+        """The next iterate of the active agents: with the line search, an Armijo step on the merit function
+        (l1 with weight mu >= 1.1 max|lambda|, or Han-Powell's per-constraint weights), else the full step.
+        Returns it, its (J, |violation|_1, |violation|_inf), mu and the penalties."""
+        if not (settings.line_search and active.any()):
+            it = it.axpy(active.astype(float), step)
+            return it, self.evaluate(probs, it), mu, penalties
+        if settings.merit == "powell":  # Han-Powell weights r_i = max(|l_i|, (r_i + |l_i|) / 2)
+            penalties = {k: np.maximum(np.abs(duals[k]), 0.5 * (r + np.abs(duals[k]))) for k, r in
+                         (self.initial_penalties(probs, it, lin) if penalties is None else penalties).items()}
+        else:
+            mu = np.maximum(mu, 1.1 * lam + 1e-6)
+        alpha, current = self._armijo(probs, it, step, active, settings, current, mu, penalties)
+        return it.axpy(alpha, step), current, mu, penalties
 
     def _record_qp_solution(self, b: int, lay: QPLayout, z: np.ndarray, dual: np.ndarray, it: Iterate, step: Iterate,
                             duals: dict[str, np.ndarray] | None) -> float:
