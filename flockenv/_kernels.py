@@ -338,18 +338,13 @@ class World(NamedTuple):
     """K_o, the beta-agents observed."""
 
 
-def flat_observations(sensed: Sensing, world: World) -> np.ndarray:
-    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table):
-    :func:`_flat_observations` of the bundles' fields (a compiled function called with a NamedTuple pays
-    about a microsecond per call to type it, a flat argument list much less)."""
-    return _flat_observations(*sensed, *world)
-
-
 @_jit
-def _flat_observations(q, velocity, cos, sin, own, nb_q, nb_velocity, nb_src, beta_dist, obstacles, target,
-                       with_target, d, d_beta, d_l, r_beta, max_obstacles) -> np.ndarray:
-    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table), from the
-    fields of :class:`Sensing` and :class:`World` in their order.
+def flat_observations(q, velocity, cos, sin, own, nb_q, nb_velocity, nb_src, beta_dist, obstacles, target,
+                      with_target, d, d_beta, d_l, r_beta, max_obstacles) -> np.ndarray:
+    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table); the arguments
+    are the fields of :class:`Sensing` and of :class:`World`, in their order: ``flat_observations(q, ...,
+    beta_dist, *world)`` (flat arguments: a compiled function called with a NamedTuple pays about a
+    microsecond per call to type it).
 
     World-frame vectors w are turned into the body frame as ``(w_x c + w_y s, w_y c - w_x s)``. Neighbour
     distances are those of the sensed positions; the K_o nearest detected obstacles (by the true distances)
@@ -449,17 +444,12 @@ class RewardWeights(NamedTuple):
     r_beta: float
 
 
-def reward_table(graph: Graph, step: StepOutcome, config: RewardWeights) -> tuple[np.ndarray, np.ndarray]:
-    """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,):
-    :func:`_reward_table` of the bundles' fields."""
-    return _reward_table(*graph, *step, *config)
-
-
 @_jit
-def _reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, target_dist, target_dist_prev, beta_dist,
-                  weights, input_weights, collision_radius, with_target, epsilon, sigma_d, sigma_d_beta, r_beta):
-    """The reward terms (8, M) and the collisions (M,) from the fields of :class:`Graph`, :class:`StepOutcome`
-    and :class:`RewardWeights` in their order.
+def reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, target_dist, target_dist_prev, beta_dist,
+                 weights, input_weights, collision_radius, with_target, epsilon, sigma_d, sigma_d_beta, r_beta):
+    """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,); the
+    arguments are the fields of :class:`Graph`, :class:`StepOutcome` and :class:`RewardWeights`, in their
+    order: ``reward_table(*graph, *step, *weights)``.
 
     sigma_eps(z) = (sqrt(1 + eps^2 |z|^2) - 1) / eps (eq. 8), evaluated from the length |z|.
     """

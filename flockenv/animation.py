@@ -145,18 +145,8 @@ def write_animation(runs: list[Trajectory], path: str | Path, fps: float = 15.0,
     painter = _Painter(runs, trail_s, r_c, d, r_beta, panel_px)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    writer = _mp4_writer(tmp, fps) if kind == ".mp4" else None
     frames = []
-    writer = None
-    if kind == ".mp4":
-        try:
-            import imageio.v2 as imageio
-            import imageio_ffmpeg  # noqa: F401  (ships the ffmpeg binary)
-        except ImportError as err:
-            raise ImportError("MP4 animations need imageio and imageio-ffmpeg: pip install 'flockenv[animation]' "
-                              "(GIFs need only Pillow)") from err
-
-        writer = imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7,
-                                    macro_block_size=16, ffmpeg_log_level="error")
     try:
         try:
             for tf in tqdm(times, desc=f"frames -> {path.name}", unit="frame", disable=not progress, leave=False):
@@ -169,17 +159,34 @@ def write_animation(runs: list[Trajectory], path: str | Path, fps: float = 15.0,
             if writer is not None:
                 writer.close()
         if kind == ".gif":
-            from PIL import Image
-
-            pictures = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT) for f in frames]
-            pictures[0].save(tmp, format="GIF", save_all=True, append_images=pictures[1:], duration=10 * delay_cs,
-                             loop=0, optimize=True)
+            _save_gif(frames, tmp, delay_cs)
         tmp.replace(path)
     except BaseException:
         tmp.unlink(missing_ok=True)  # never leave a partial file behind
         raise
     painter.close()
     return AnimationResult(path, len(times), (painter.width, painter.height), time.perf_counter() - start)
+
+
+def _mp4_writer(path: Path, fps: float) -> Any:
+    """An imageio FFMPEG writer of H.264 at ``fps`` (imageio and imageio-ffmpeg, the ``animation`` extra)."""
+    try:
+        import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401  (ships the ffmpeg binary)
+    except ImportError as err:
+        raise ImportError("MP4 animations need imageio and imageio-ffmpeg: pip install 'flockenv[animation]' "
+                          "(GIFs need only Pillow)") from err
+    return imageio.get_writer(path, format="FFMPEG", fps=fps, codec="libx264", quality=7, macro_block_size=16,
+                              ffmpeg_log_level="error")
+
+
+def _save_gif(frames: list[np.ndarray], path: Path, delay_cs: int) -> None:
+    """The frames as a looping GIF of 64 colours, ``delay_cs`` centiseconds a frame (Pillow)."""
+    from PIL import Image
+
+    pictures = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT) for f in frames]
+    pictures[0].save(path, format="GIF", save_all=True, append_images=pictures[1:], duration=10 * delay_cs,
+                     loop=0, optimize=True)
 
 
 class _Painter:

@@ -83,6 +83,7 @@ class SwarmCore:
         self.u_max = np.asarray(sc.u_max, dtype=float)
         self._u_low = -self.u_max
         self.noise = SensorNoise(settings.position_noise, settings.state_noise)
+        self._actuator_noisy = settings.actuator_noise > 0
         self._world = observation_world(sc, settings.max_obstacles)
         self._reward_weights = reward_weights(settings.reward, sc)
         per_block = max(1, int(block_rows) // N)  # swarms per block
@@ -150,7 +151,7 @@ class SwarmCore:
         """One step of every swarm with the commanded inputs ``u`` (B N, m) (finite floats): actuator noise,
         saturation to +-u_max, the dynamics (eq. 30), geometry, rewards, statistics and observations.
         Returns which robots' inputs saturated (B N,) bool."""
-        if self.settings.actuator_noise > 0:  # the actuator adds noise, then saturates
+        if self._actuator_noisy:  # the actuator adds noise, then saturates
             u_applied = np.clip(u + self._actuator_noise(u.shape[1]), -self.u_max, self.u_max)
             saturated = np.any(np.abs(u) > self.u_max, axis=1)
         else:

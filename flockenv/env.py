@@ -404,7 +404,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     def _observation_dicts(self) -> dict[str, Any]:
         """The core's observations, one entry per agent (local: a dict of that agent's rows)."""
         obs = self._core.observations
-        if isinstance(obs, np.ndarray):
+        if self.obs_mode == "flat":
             return dict(zip(self.agents, obs, strict=True))
         keys = list(obs)
         rows = zip(*(list(v) for v in obs.values()), strict=True)

@@ -101,9 +101,8 @@ def flat_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, wo
         nb_src = np.where(sensed.nb_idx >= 0, np.arange(M * K).reshape(M, K), -1)
     else:
         nb_q, nb_velocity, nb_src = q, velocity, sensed.nb_idx
-    return _kernels.flat_observations(_kernels.Sensing(q, velocity, np.cos(heading), np.sin(heading),
-                                                       model.body_features(x), nb_q, nb_velocity, nb_src, beta_dist),
-                                      world)
+    return _kernels.flat_observations(q, velocity, np.cos(heading), np.sin(heading), model.body_features(x), nb_q,
+                                      nb_velocity, nb_src, beta_dist, *world)  # the fields of Sensing, World
 
 
 def local_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, world: _kernels.World, n_agents: int,

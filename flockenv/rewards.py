@@ -71,10 +71,10 @@ def reward_terms(model: Dynamics, x: np.ndarray, u: np.ndarray, nbrs: Neighbours
     before the step, ``beta_dist`` (M, K) the beta-agent distances (eq. 21), ``weights`` the constants of
     :func:`reward_weights`.
     """
-    graph = _kernels.Graph(nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist, nbrs.degree)
-    step = _kernels.StepOutcome(model.body_features(x), u, q, look if look is not None else q, target_dist,
-                                target_dist_prev, beta_dist)
-    return _kernels.reward_table(graph, step, weights)
+    return _kernels.reward_table(nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist, nbrs.degree,  # Graph
+                                 model.body_features(x), u, q, look if look is not None else q, target_dist,
+                                 target_dist_prev, beta_dist,  # StepOutcome
+                                 *weights)
 
 
 def reward_weights(config: RewardConfig, scenario: Scenario) -> _kernels.RewardWeights:

@@ -71,12 +71,7 @@ class IpoptNLP:
         nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*g)}
         opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "acceptable_tol": tol}}
         self.solver = ca.nlpsol("nldmpf_ipopt", "ipopt", nlp, opts)
-        u_max = problem.u_max
-        n_s = H * (2 * V + W)
-        self.lbx = np.concatenate([np.tile(-u_max, (H, 1)).ravel(order="F"), np.full(H * 5, -np.inf),
-                                   np.zeros(n_s)])  # (28.e-g)
-        self.ubx = np.concatenate([np.tile(u_max, (H, 1)).ravel(order="F"), np.full(H * 5, np.inf),
-                                   np.full(n_s, np.inf)])
+        self.lbx, self.ubx = _variable_bounds(problem.u_max, H, V, W)
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
 
     def solve(self, probs: LocalProblems, row: int, start: Iterate) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -94,3 +89,12 @@ class IpoptNLP:
         U = z[:2 * H].reshape(H, 2, order="F")
         X = z[2 * H:7 * H].reshape(H, 5, order="F")
         return U, X, self.solver.stats()
+
+
+def _variable_bounds(u_max: np.ndarray, H: int, V: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of z = (vec U, vec X, slacks), column-major as ``ca.vec``: |u| <= u_max (16), free states,
+    slacks >= 0 (28.e-g)."""
+    n_s = H * (2 * V + W)
+    lbx = np.concatenate([np.tile(-u_max, (H, 1)).ravel(order="F"), np.full(H * 5, -np.inf), np.zeros(n_s)])
+    ubx = np.concatenate([np.tile(u_max, (H, 1)).ravel(order="F"), np.full(H * 5, np.inf), np.full(n_s, np.inf)])
+    return lbx, ubx

@@ -373,27 +373,8 @@ def build_cvxpy_qp(layout: QPLayout, weights: QPWeights, u_max: np.ndarray, stat
     sm = cp.Variable((H, V), nonneg=True, name="s_minus") if V else None  # (14.d)
     sp = cp.Variable((H, V), nonneg=True, name="s_plus") if V else None
     sb = cp.Variable((H, W), nonneg=True, name="s_beta") if W else None  # (28.f)
-    par = {
-        "A": [cp.Parameter((n, n), name=f"A{ell}") for ell in range(H)],
-        "B": [cp.Parameter((n, m), name=f"B{ell}") for ell in range(H)],
-        "c": cp.Parameter((H, n), name="c"),
-        "x_target": cp.Parameter((H, n), name="x_target"),
-    }
-    cons = [cp.abs(U) <= np.broadcast_to(u_max, (H, m))]  # (16)
-    for ell in range(H):  # linearised (14.a)
-        prev = par["A"][ell] @ X[ell - 1] if ell > 0 else 0
-        cons.append(X[ell] == prev + par["B"][ell] @ U[ell] + par["c"][ell])
-    if V:
-        par["Gx"], par["Gy"], par["e"] = (cp.Parameter((H, V), name=nm) for nm in ("Gx", "Gy", "e"))
-        for ell in range(H):
-            delta = cp.multiply(par["Gx"][ell], X[ell, 0]) + cp.multiply(par["Gy"][ell], X[ell, 1]) + par["e"][ell]
-            cons += [delta <= sp[ell], -delta <= sm[ell]]  # linearised (14.b-c)
-    if W:
-        par["Gbx"], par["Gby"], par["eb"] = (cp.Parameter((H, W), name=nm) for nm in ("Gbx", "Gby", "eb"))
-        for ell in range(H):
-            delta_b = (cp.multiply(par["Gbx"][ell], X[ell, 0]) + cp.multiply(par["Gby"][ell], X[ell, 1])
-                       + par["eb"][ell])
-            cons.append(-delta_b <= sb[ell])  # linearised (28.d)
+    par: dict = {"x_target": cp.Parameter((H, n), name="x_target")}
+    cons = _cvxpy_constraints(layout, u_max, U, X, sm, sp, sb, par)
     w = weights
     if full_hessian:  # 1/2 z' P z + p' z over z = (U, X, s-, s+, s_b) of eq. 27, P from BFGS
         parts = [U, X] + [v for v in (sm, sp, sb) if v is not None]
@@ -417,6 +398,33 @@ def build_cvxpy_qp(layout: QPLayout, weights: QPWeights, u_max: np.ndarray, stat
     problem = cp.Problem(cp.Minimize(cost), cons)
     variables = {"U": U, "X": X, "s_minus": sm, "s_plus": sp, "s_beta": sb}
     return problem, variables, par
+
+
+def _cvxpy_constraints(layout: QPLayout, u_max: np.ndarray, U, X, sm, sp, sb, par: dict) -> list:
+    """The QP's constraints in cvxpy: the input box (16), the linearised dynamics (14.a) and the linearised
+    neighbour (14.b-c) and beta-agent (28.d) constraints on the slacks; their Parameters go into ``par``."""
+    import cvxpy as cp
+
+    H, n, m, V, W = layout.H, layout.n, layout.m, layout.V, layout.W
+    par["A"] = [cp.Parameter((n, n), name=f"A{ell}") for ell in range(H)]
+    par["B"] = [cp.Parameter((n, m), name=f"B{ell}") for ell in range(H)]
+    par["c"] = cp.Parameter((H, n), name="c")
+    cons = [cp.abs(U) <= np.broadcast_to(u_max, (H, m))]  # (16)
+    for ell in range(H):  # linearised (14.a)
+        prev = par["A"][ell] @ X[ell - 1] if ell > 0 else 0
+        cons.append(X[ell] == prev + par["B"][ell] @ U[ell] + par["c"][ell])
+    if V:
+        par["Gx"], par["Gy"], par["e"] = (cp.Parameter((H, V), name=nm) for nm in ("Gx", "Gy", "e"))
+        for ell in range(H):
+            delta = cp.multiply(par["Gx"][ell], X[ell, 0]) + cp.multiply(par["Gy"][ell], X[ell, 1]) + par["e"][ell]
+            cons += [delta <= sp[ell], -delta <= sm[ell]]  # linearised (14.b-c)
+    if W:
+        par["Gbx"], par["Gby"], par["eb"] = (cp.Parameter((H, W), name=nm) for nm in ("Gbx", "Gby", "eb"))
+        for ell in range(H):
+            delta_b = (cp.multiply(par["Gbx"][ell], X[ell, 0]) + cp.multiply(par["Gby"][ell], X[ell, 1])
+                       + par["eb"][ell])
+            cons.append(-delta_b <= sb[ell])  # linearised (28.d)
+    return cons
 
 
 def set_cvxpy_parameters(par: dict, data: QPData) -> None:

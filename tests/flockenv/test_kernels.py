@@ -146,12 +146,12 @@ def test_flat_observations_are_the_numpy_formulas_bit_for_bit():
     points, _ = beta_agents(q, OBSTACLES)
     sensing = kernels.Sensing(q, vel, c, s, own, q, vel, nb_idx, bdist)
     world = kernels.World(OBSTACLES, target, True, 7.0, 4.2, 10.0, 8.0, ko)
-    got = kernels.flat_observations(sensing, world)
+    got = kernels.flat_observations(*sensing, *world)
     ref = numpy_observations(q, vel, c, s, own, nb_idx, nb_dist, points, bdist, look, tdist, 7.0, 4.2, 8.0, ko)
     assert got.dtype == np.float32 and got.shape == (2 * n, 2 + 6 * k + 4 * ko + 4)
     assert (ref[:, 2 + 6 * k + 3::4][:, :ko] == 0).any()  # some obstacles undetected
     np.testing.assert_array_equal(got, ref)
-    no_target = kernels.flat_observations(sensing, world._replace(with_target=False))
+    no_target = kernels.flat_observations(*sensing, *world._replace(with_target=False))
     assert not no_target[:, -4:].any()
 
 
@@ -171,7 +171,7 @@ def test_reward_table_matches_the_numpy_formulas():
     graph = kernels.Graph(pair_i, pair_j, pair_dist, degree)
     step = kernels.StepOutcome(own, u, q, look, tdist, prev, bdist)
     config = kernels.RewardWeights(weights, INPUT_WEIGHTS, 3.0, True, eps, sigma(7.0), sigma(4.2), 8.0)
-    table, collided = kernels.reward_table(graph, step, config)
+    table, collided = kernels.reward_table(*graph, *step, *config)
     denom = np.maximum(degree, 1)
     near = np.where(bdist <= 8.0, np.maximum(sigma(4.2) - sigma(bdist), 0.0), 0.0)
     hits = np.bincount(pair_i, pair_dist < 3.0, minlength=n) + (bdist < 3.0).sum(axis=1)
@@ -190,5 +190,5 @@ def test_reward_table_matches_the_numpy_formulas():
     np.testing.assert_array_equal(collided, hits)
     for t, name in enumerate(TERM_NAMES):
         np.testing.assert_allclose(table[t], ref[name], rtol=1e-13, atol=1e-15, err_msg=name)
-    off = kernels.reward_table(graph, step, config._replace(weights=np.zeros(8), with_target=False))[0]
+    off = kernels.reward_table(*graph, *step, *config._replace(weights=np.zeros(8), with_target=False))[0]
     assert not off.any()  # weight 0 (and no target): the term is 0
