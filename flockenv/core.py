@@ -23,7 +23,7 @@ import numpy as np
 
 from flockenv import _kernels, metrics
 from flockenv.neighbours import SEARCHES, Neighbours, concat_neighbours
-from flockenv.observations import SensorNoise, flat_observations, local_observations, observation_world, sense
+from flockenv.observations import Sensed, SensorNoise, flat_observations, local_observations, observation_world, sense
 from flockenv.rewards import TERM_NAMES, reward_terms, reward_weights
 from flockenv.scenarios import initial_states
 from flockenv.settings import SwarmSettings
@@ -84,6 +84,7 @@ class SwarmCore:
         self._u_low = -self.u_max
         self.noise = SensorNoise(settings.position_noise, settings.state_noise)
         self._actuator_noisy = settings.actuator_noise > 0
+        self._sensor_noisy = settings.sensor_noise
         self._world = observation_world(sc, settings.max_obstacles)
         self._reward_weights = reward_weights(settings.reward, sc)
         per_block = max(1, int(block_rows) // N)  # swarms per block
@@ -159,7 +160,10 @@ class SwarmCore:
             saturated = (u_applied != u).any(axis=1)
         self.applied_inputs = u_applied
         self.saturation_count += saturated
-        self.steps += 1
+        if self.n_swarms == 1:
+            self.steps[0] += 1  # (a tenth of the cost of the ufunc on one element)
+        else:
+            self.steps += 1
         self.stats.add_inputs(u_applied)
         if len(self.blocks) == 1:
             self.x = self.model.step(self.x, u_applied)  # a new array: FlockingEnv's log keeps the old one
@@ -197,7 +201,7 @@ class SwarmCore:
         """:meth:`episode_ends` of a single swarm (``n_swarms == 1``), as Python bools: the same rule, a few
         microseconds less per step of a small swarm."""
         terminated = bool(self.settings.reward.terminate_on_collision and self.collided.any())
-        return terminated, not terminated and int(self.steps[0]) >= self.max_steps
+        return terminated, not terminated and self.steps.item() >= self.max_steps
 
     # ------------------------------------------------------------------ metrics
 
@@ -238,7 +242,7 @@ class SwarmCore:
                 centroid_to_target = math.hypot(cx - tx, cy - ty)
             else:
                 centroid_to_target = math.inf
-            return [{"t": int(self.steps[0]) * self.scenario.dt, "J_q": j_q[0], "d_a": float(self.stats.d_a[0]),
+            return [{"t": self.steps.item() * self.scenario.dt, "J_q": j_q[0], "d_a": float(self.stats.d_a[0]),
                      "d_o": float(self.stats.d_o[0]), "n_edges": len(nbrs.pair_i) // 2,
                      "connected": metrics.graph_is_connected(N, nbrs.pair_i, nbrs.pair_j),
                      "centroid_to_target": centroid_to_target}]
@@ -293,7 +297,8 @@ class SwarmCore:
     def _observe(self, x: np.ndarray, geo: Geometry, generators: list[np.random.Generator]):
         """Observations of the robots ``x`` of some whole swarms (their generators draw the sensor noise)."""
         s = self.settings
-        sensed = sense(x, geo.nbrs.nb_idx, self.noise, generators, self.n_agents)
+        sensed = sense(x, geo.nbrs.nb_idx, self.noise, generators, self.n_agents) if self._sensor_noisy \
+            else Sensed(x, None, geo.nbrs.nb_idx, False)
         if s.obs_mode == "flat":
             return flat_observations(self.model, sensed, geo.beta_dist, self._world)
         return local_observations(self.model, sensed, geo.beta_dist, self._world, self.n_agents, s.dtype)
@@ -309,7 +314,7 @@ class SwarmCore:
         """The new sample of ``swarms`` (the swarms of ``geo``), its d_a and its beta-agent distances (which give
         d_o, eq. 21), into the running episode statistics."""
         if self.n_swarms == 1:
-            self.stats.add_one(int(self.steps[0]), float(geo.nbrs.swarm_min[0]), geo.beta_dist)
+            self.stats.add_one(self.steps.item(), float(geo.nbrs.swarm_min[0]), geo.beta_dist)
         else:
             self.stats.add_sample(swarms, self.steps[swarms], geo.nbrs.swarm_min, geo.beta_dist)
 

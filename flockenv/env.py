@@ -309,7 +309,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     @property
     def _t(self) -> float:
-        return int(self._core.steps[0]) * self.dt
+        return self._core.steps.item() * self.dt
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The episode so far: times (T+1,), states (T+1, N, n), applied actions (T, N, m)."""
@@ -330,7 +330,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         """Table 1's metrics of the episode so far, kept online (:class:`flockenv.metrics.RunningSummary`:
         the values :func:`flockenv.metrics.episode_summary` gives for :meth:`trajectory`, with or without the log)."""
         self._check_reset("episode_summary")
-        values = self._core.stats.summary_one(int(self._core.steps[0]), self._j_q())
+        values = self._core.stats.summary_one(self._core.steps.item(), self._j_q())
         return metrics.EpisodeSummary(*values, transient_skip=self.transient_skip)
 
     def check_action(self, agent: str, action: Any) -> np.ndarray:
@@ -417,7 +417,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     def _summary_infos(self, j_q: float) -> dict[str, float]:
         """The ``summary_*`` entries: the episode so far (:data:`SUMMARY_INFO_KEYS`)."""
-        return dict(zip(SUMMARY_INFO_KEYS, self._core.stats.summary_one(int(self._core.steps[0]), j_q), strict=True))
+        return dict(zip(SUMMARY_INFO_KEYS, self._core.stats.summary_one(self._core.steps.item(), j_q), strict=True))
 
     def _infos(self, saturated: np.ndarray, terms: np.ndarray | None, last: bool = False) -> dict[str, dict]:
         if self.info_mode == "minimal":
