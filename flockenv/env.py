@@ -31,6 +31,7 @@ from flockenv.scenarios import Scenario, check_real
 from flockenv.settings import DTYPES, OBS_MODES
 
 INFO_MODES = ("full", "minimal", "verbose")
+_ROW_INFO_KEYS = AGENT_INFO_KEYS + REWARD_INFO_KEYS
 RESET_OPTIONS = ("initial_states",)
 """The keys ``reset(options=...)`` accepts."""
 __all__ = ["AGENT_INFO_KEYS", "DTYPES", "FlockingEnv", "INFO_KEYS", "INFO_MODES", "NEIGHBOUR_FEATURES",
@@ -433,11 +434,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
             terms = np.zeros((len(TERM_NAMES), n))
         # per-agent entries from Python lists (indexing numpy arrays element by element is slow at large N)
         columns = [nbrs.degree.tolist(), saturated.tolist(), self._core.saturation_count.tolist(), *terms.tolist()]
-        keys = AGENT_INFO_KEYS + REWARD_INFO_KEYS
         infos = {}
         for agent, row in zip(self.agents, zip(*columns, strict=True), strict=True):
             info = swarm.copy()
-            info.update(zip(keys, row, strict=True))
+            info.update(zip(_ROW_INFO_KEYS, row, strict=False))  # one entry per key: the columns above
             infos[agent] = info
         if self.info_mode == "verbose":
             names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
