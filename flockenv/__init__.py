@@ -1,7 +1,9 @@
 """flockenv: swarms of nonholonomic robots for predictive, classical and learned flocking.
 
 Implements the environment of "Nonlinear Distributed Model Predictive Flocking with
-Obstacle Avoidance" (Hastedt and Werner) as a PettingZoo ParallelEnv.
+Obstacle Avoidance" (Hastedt and Werner) as a PettingZoo ParallelEnv (:class:`FlockingEnv`, one
+swarm) and a Stable-Baselines3 VecEnv of B swarms (:class:`flockenv.vector.BatchedFlockingEnv`):
+two adapters over one batched swarm core (:class:`flockenv.core.SwarmCore`).
 
 >>> import flockenv
 >>> env = flockenv.parallel_env(scenario="free_flocking")

@@ -48,6 +48,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
     alpha-lattice with inter-agent distance ``d`` (Sec. 3.1), optionally reach a static
     gamma-agent (Sec. 3.2) and avoid static circular obstacles that appear to each robot as
     beta-agents (Sec. 3.3). Scenarios: ``free_flocking`` (Sec. 4.1) and ``obstacles`` (Sec. 4.2).
+    The PettingZoo adapter (dicts, validation, infos, render) of a :class:`~flockenv.core.SwarmCore`
+    of one swarm; :class:`~flockenv.vector.BatchedFlockingEnv` adapts the same core for B swarms.
 
     ## Action Space
     ``Box(-u_max, u_max, (2,), float32)`` per agent: force F [N] and torque tau [N m]
@@ -136,6 +138,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     | infos | "full" | "full", "verbose" or "minimal" (see Infos) |
     | dtype | "float32" | float type of ``state()`` and of the local observations: "float32" or "float64" |
     | record_trajectory | True | keep every state and input for :meth:`trajectory` (off: constant memory) |
+    | neighbour_search | "auto" | "dense", "grid" or "kdtree" (the same neighbours; auto: dense up to 32 robots) |
     | **options | | Scenario fields: obstacles, target, d, r_c, r_beta, d_beta, d_l, u_max, ... |
 
     >>> import flockenv
