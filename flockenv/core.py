@@ -26,7 +26,7 @@ from flockenv.neighbours import SEARCHES, Neighbours, concat_neighbours
 from flockenv.observations import Sensed, SensorNoise, flat_observations, local_observations, observation_world, sense
 from flockenv.rewards import TERM_NAMES, reward_terms, reward_weights
 from flockenv.scenarios import initial_states
-from flockenv.settings import SwarmSettings
+from flockenv.settings import SwarmSettings, count
 
 BLOCK_ROWS = 4096
 """A step handles the swarms in blocks of about this many robots (rows): the arrays of a block stay in cache."""
@@ -324,3 +324,16 @@ def _concatenate(parts: list[np.ndarray | dict[str, np.ndarray]]) -> np.ndarray 
     if isinstance(parts[0], dict):
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     return np.concatenate(parts)
+
+
+def _adapter_max_steps(env: Any) -> int:
+    return env._core.max_steps
+
+
+def _set_adapter_max_steps(env: Any, value: int) -> None:
+    env._core.max_steps = count("max_steps", value, minimum=1)
+
+
+ADAPTER_MAX_STEPS = property(_adapter_max_steps, _set_adapter_max_steps,
+                             doc="Truncation step (settable, e.g. for a curriculum; counts from the episode's start).")
+"""The ``max_steps`` property of an adapter that holds its core as ``_core`` (both envs)."""

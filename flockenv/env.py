@@ -15,6 +15,7 @@ from pettingzoo import ParallelEnv
 
 from flockenv import metrics, settings
 from flockenv.core import (
+    ADAPTER_MAX_STEPS,
     AGENT_INFO_KEYS,
     INFO_KEYS,
     REWARD_INFO_KEYS,
@@ -297,14 +298,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     # ------------------------------------------------------------------ records
 
-    @property
-    def max_steps(self) -> int:
-        """Truncation step (settable, e.g. for a curriculum; counts from the episode's start)."""
-        return self._core.max_steps
-
-    @max_steps.setter
-    def max_steps(self, value: int) -> None:
-        self._core.max_steps = settings.count("max_steps", value, minimum=1)
+    max_steps = ADAPTER_MAX_STEPS
 
     @property
     def states(self) -> np.ndarray:

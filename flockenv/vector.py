@@ -30,7 +30,15 @@ except ImportError:  # pragma: no cover - exercised only without the "rl" extra
     VecEnvIndices = VecEnvObs = VecEnvStepReturn = Any
 
 from flockenv import settings
-from flockenv.core import AGENT_INFO_KEYS, BLOCK_ROWS, REWARD_INFO_KEYS, SUMMARY_INFO_KEYS, SWARM_INFO_KEYS, SwarmCore
+from flockenv.core import (
+    ADAPTER_MAX_STEPS,
+    AGENT_INFO_KEYS,
+    BLOCK_ROWS,
+    REWARD_INFO_KEYS,
+    SUMMARY_INFO_KEYS,
+    SWARM_INFO_KEYS,
+    SwarmCore,
+)
 from flockenv.dynamics import Dynamics
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario
@@ -232,14 +240,7 @@ class BatchedFlockingEnv(VecEnv):
 
     # ------------------------------------------------------------------ extras
 
-    @property
-    def max_steps(self) -> int:
-        """Truncation step (settable, e.g. for a curriculum; counts from the episode's start)."""
-        return self._core.max_steps
-
-    @max_steps.setter
-    def max_steps(self, value: int) -> None:
-        self._core.max_steps = settings.count("max_steps", value, minimum=1)
+    max_steps = ADAPTER_MAX_STEPS
 
     @property
     def states(self) -> np.ndarray:
