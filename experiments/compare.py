@@ -27,7 +27,6 @@ still closer than d (see the reference notes). ``--transient-skip 0`` keeps ever
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -35,8 +34,9 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from experiments.io import output_dir, write_csv, write_json, write_npz
+from experiments.io import output_dir, save_figure, write_csv, write_json, write_npz
 from experiments.rollout import EpisodeRecord, run_episode
+from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 
 TABLE_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "wall_time_s")
 PAPER_TABLE_1 = {
@@ -77,12 +77,18 @@ def make_policy(spec: str, scenario: str):
         from policies.olfati_saber import OlfatiSaber
 
         return OlfatiSaber.from_paper()
-    if spec.endswith(".zip") or Path(spec).exists():
-        from policies.learned import SB3Policy
+    check_spec(spec)
+    from policies.learned import SB3Policy
 
-        return SB3Policy.load(spec)
-    raise ValueError(f"unknown policy {spec!r}: use nldmpf, nldmpf-original, olfati-saber or the path of a "
-                     "saved model (.zip)")
+    return SB3Policy.load(spec)
+
+
+def check_spec(spec: str) -> None:
+    """``ValueError`` for a policy :func:`make_policy` would not know (checked before any run starts)."""
+    known = (*NLDMPF_BY_SOLVER.values(), "olfati-saber", "olfati_saber", "os")
+    if spec not in known and not (spec.endswith(".zip") or Path(spec).exists()):
+        raise ValueError(f"unknown policy {spec!r}: use nldmpf, nldmpf-original, olfati-saber or the path of a "
+                         "saved model (.zip)")
 
 
 def make_env(policy: Any, scenario: str, initial_states: str | np.ndarray, duration: float | None,
@@ -162,7 +168,7 @@ def plot_distances(runs: list[tuple[str, EpisodeRecord, Any]], path: Path, t_max
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    save_figure(fig, path, dpi=150)
     plt.close(fig)
 
 
@@ -194,7 +200,7 @@ def plot_trajectories(runs: list[tuple[str, EpisodeRecord, Any]], path: Path) ->
     axes[0][0].legend(fontsize=8, loc="upper left")
     fig.suptitle("agent trajectories (cf. Fig. 4)")
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    save_figure(fig, path, dpi=150)
     plt.close(fig)
 
 
@@ -231,33 +237,44 @@ def perturbed_initial_states(scenario: str, sigma: float, seed: int) -> np.ndarr
     return states
 
 
+def monte_carlo_run(spec: str, scenario: str, seed: int, duration: float | None, transient_skip: float,
+                    perturb_m: float | None) -> dict[str, Any]:
+    """One run of the Monte Carlo study: the policy ``spec`` from the random initial states of ``seed`` (or,
+    with ``perturb_m``, the paper's perturbed by :func:`perturbed_initial_states`); its Table 1 row."""
+    policy = make_policy(spec, scenario)
+    start = "random" if perturb_m is None else perturbed_initial_states(scenario, perturb_m, seed)
+    env = make_env(policy, scenario, start, duration, transient_skip)
+    record = run_episode(env, policy, seed=seed, progress=False)
+    row = {**table_row(policy.name, record), "seed": seed}
+    if perturb_m is not None:
+        row["perturb_m"] = perturb_m
+    return row
+
+
 def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float | None, transient_skip: float,
-                out: Path, progress: bool, perturb: float | None = None) -> list[dict[str, Any]]:
-    """Every policy on ``n_seeds`` random initial states; resumes from seeds already on disk.
+                out: Path, progress: bool, perturb: float | None = None, workers: int = 1,
+                address: str | None = None, resume: bool = False) -> list[dict[str, Any]]:
+    """Every policy on ``n_seeds`` random initial states, as a sweep (:mod:`experiments.sweep`: ``workers``
+    processes of a local Ray or a cluster at ``address``; each run kept in ``out/seeds/`` as it ends;
+    ``resume`` continues an interrupted sweep whose settings were the same).
 
     With ``perturb`` (a standard deviation [m]) the runs start instead from the paper's initial
     states with the positions perturbed (:func:`perturbed_initial_states`): the spread of a metric
     that hinges on one close pass (min(d_o)) under tiny changes of the start.
     """
-    seed_dir = out / ("perturbed" if perturb is not None else "seeds")
-    seed_dir.mkdir(exist_ok=True)
-    per_policy: dict[str, list[dict[str, Any]]] = {}
+    runs = []
     for spec in specs:
         name = make_policy(spec, scenario).name
         for seed in range(n_seeds):
-            path = seed_dir / f"{name}_seed{seed}.json"
-            if path.exists():
-                row = json.loads(path.read_text())
-            else:
-                policy = make_policy(spec, scenario)
-                start = "random" if perturb is None else perturbed_initial_states(scenario, perturb, seed)
-                env = make_env(policy, scenario, start, duration, transient_skip)
-                record = run_episode(env, policy, seed=seed, progress=progress, desc=f"{name} seed {seed}")
-                row = {**table_row(name, record), "seed": seed}
-                if perturb is not None:
-                    row["perturb_m"] = perturb
-                write_json(path, row)
-            per_policy.setdefault(name, []).append(row)
+            settings = {"spec": spec, "scenario": scenario, "seed": seed, "duration": duration,
+                        "transient_skip": transient_skip, "perturb_m": perturb}
+            runs.append(Run(f"{_file_safe(name)}_seed{seed}", settings))
+    folder = out / ("perturbed" if perturb is not None else "seeds")
+    results = run_sweep(monte_carlo_run, runs, folder, workers=workers, address=address, resume=resume,
+                        progress=progress, desc="Monte Carlo runs")
+    per_policy: dict[str, list[dict[str, Any]]] = {}
+    for row in results:
+        per_policy.setdefault(row["policy"], []).append(row)
     rows = []
     for name, seed_rows in per_policy.items():
         for key in TABLE_KEYS:
@@ -268,6 +285,11 @@ def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float |
                          "ci95_high": high, "min": float(finite.min()) if len(finite) else float("nan"),
                          "max": float(finite.max()) if len(finite) else float("nan"), "n": int(len(finite))})
     return rows
+
+
+def _file_safe(name: str) -> str:
+    """``name`` with every character but letters, digits and ._- replaced by _ (a run's file name)."""
+    return "".join(c if c.isalnum() or c in "._-" else "_" for c in name).lstrip(".") or "policy"
 
 
 def _as_float(v: Any) -> float:
@@ -293,11 +315,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--transient-skip", type=float, default=5.0, help="seconds left out of min_d_a")
     parser.add_argument("--quick", action="store_true", help=f"a {QUICK_DURATION:.0f} s run for smoke tests")
     parser.add_argument("--out", default="results/compare")
-    parser.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    add_sweep_arguments(parser)
     parser.add_argument("--animate", action="store_true",
                         help="also write animation.mp4 and animation.gif of the runs side by side")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    check_sweep_arguments(parser, args)
+    for spec in args.policies:
+        try:
+            check_spec(spec)
+        except ValueError as err:
+            parser.error(str(err))
+    if args.seeds < 0:
+        parser.error(f"--seeds must be >= 0, got {args.seeds}")
+    if not (np.isfinite(args.transient_skip) and args.transient_skip >= 0):
+        parser.error(f"--transient-skip must be a finite number of seconds >= 0, got {args.transient_skip}")
+    if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
+        parser.error(f"--duration must be a positive, finite number of seconds, got {args.duration}")
+    if args.resume and not (args.seeds > 0 or args.perturb is not None):
+        parser.error("--resume continues a --seeds or --perturb study; a single comparison run is not a sweep")
     if args.perturb is not None and not (np.isfinite(args.perturb) and args.perturb > 0 and args.perturb_seeds > 0):
         parser.error("--perturb needs a positive, finite SIGMA and --perturb-seeds >= 1")
     if args.perturb is not None and args.seeds > 0:
@@ -315,7 +351,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def run_study(args: argparse.Namespace, specs: list[str], duration: float | None, out: Path, progress: bool) -> None:
     """``--seeds`` (Monte Carlo over random starts) or ``--perturb`` (perturbed paper starts): files and a table."""
     n_runs = args.seeds if args.seeds > 0 else args.perturb_seeds
-    rows = monte_carlo(specs, args.scenario, n_runs, duration, args.transient_skip, out, progress, args.perturb)
+    rows = monte_carlo(specs, args.scenario, n_runs, duration, args.transient_skip, out, progress, args.perturb,
+                       workers=args.workers, address=args.address, resume=args.resume)
     stem = "montecarlo" if args.perturb is None else "perturbed"
     write_json(out / f"{stem}.json", rows)
     write_csv(out / f"{stem}.csv", rows)
@@ -358,7 +395,7 @@ def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
     duration = QUICK_DURATION if args.quick and args.duration is None else args.duration
     specs = expand_specs(args.policies, args.solver)
-    out = output_dir(args.out, args.force)
+    out = output_dir(args.out, args.force, args.resume)
     progress = not args.no_progress
     if args.seeds > 0 or args.perturb is not None:
         run_study(args, specs, duration, out, progress)

@@ -1,4 +1,5 @@
-"""Result files: output folders that never overwrite an earlier run, atomic writes."""
+"""Result files: output folders claimed by one run each (never shared, never overwritten unasked), atomic
+writes with the usual file mode (0644 under umask 022)."""
 
 from __future__ import annotations
 
@@ -6,24 +7,69 @@ import csv
 import json
 import math
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+CLAIM_FILE = ".flockenv-output"
+"""The file that marks a folder as the output of one run of an experiment (created exclusively)."""
 
-def output_dir(path: str | os.PathLike, force: bool = False) -> Path:
-    """Create ``path``; if it already holds files (and not ``force``), use ``path_2``, ``path_3``, ..."""
+
+def output_dir(path: str | os.PathLike, force: bool = False, resume: bool = False) -> Path:
+    """The output folder of one run of an experiment, claimed for it alone.
+
+    By default ``path``, or ``path_2``, ``path_3``, ... if it already holds files or another run claimed it
+    (a marker file created with ``O_EXCL``: two runs started together never share a folder). ``resume``:
+    ``path`` itself, to continue an interrupted sweep there (:mod:`experiments.sweep` checks the settings).
+    ``force``: ``path`` itself, emptied first (no stale file of an earlier run is left); only a folder that
+    holds a claim file (made by this function) or nothing is emptied.
+    """
+    if force and resume:
+        raise ValueError("--force starts over and --resume continues: choose one")
     base = Path(path)
+    if resume or force:
+        base.mkdir(parents=True, exist_ok=True)
+        if force:
+            children = list(base.iterdir())
+            if children and not (base / CLAIM_FILE).exists():  # never empty a folder this project did not make
+                raise ValueError(f"--force empties an output folder of an earlier run; {base} is not one (no "
+                                 f"{CLAIM_FILE} in it): remove it yourself or choose another --out")
+            for child in children:
+                shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+        _claim(base, exclusive=False)
+        return base
     candidate, k = base, 1
-    while not force and candidate.exists() and any(candidate.iterdir()):
+    while True:
+        candidate.mkdir(parents=True, exist_ok=True)
+        if not any(c.name != CLAIM_FILE for c in candidate.iterdir()) and _claim(candidate, exclusive=True):
+            break
         k += 1
         candidate = base.with_name(f"{base.name}_{k}")
-    candidate.mkdir(parents=True, exist_ok=True)
     if candidate != base:
-        print(f"{base} already holds results; writing to {candidate} instead (use --force to overwrite)")
+        print(f"{base} already holds results; writing to {candidate} instead (--resume continues it, "
+              "--force starts over)")
     return candidate
+
+
+def _claim(folder: Path, exclusive: bool) -> bool:
+    """Create the folder's claim file; False if ``exclusive`` and another run holds it."""
+    try:
+        fd = os.open(folder / CLAIM_FILE, os.O_CREAT | os.O_WRONLY | (os.O_EXCL if exclusive else 0), _file_mode())
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"{os.getpid()}\n")
+    return True
+
+
+def _file_mode() -> int:
+    """The mode a new file gets (0o666 less the umask, e.g. 0o644), which a temp file does not (0o600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -31,6 +77,7 @@ def _atomic_write(path: Path, write) -> None:
     try:
         with os.fdopen(fd, "w", newline="") as fh:
             write(fh)
+        os.chmod(tmp, _file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -38,11 +85,12 @@ def _atomic_write(path: Path, write) -> None:
         raise
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy numbers and arrays as Python ones; NaN -> None, inf -> "inf" (what the JSON files hold)."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, (np.floating, float)):
         v = float(value)
         return v if math.isfinite(v) else None if math.isnan(v) else ("inf" if v > 0 else "-inf")
@@ -51,14 +99,14 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, np.bool_):
         return bool(value)
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     return value
 
 
 def write_json(path: str | os.PathLike, data: Any) -> Path:
     """Write JSON atomically (temp file, then rename); NaN -> null, inf -> "inf"."""
     path = Path(path)
-    _atomic_write(path, lambda fh: json.dump(_jsonable(data), fh, indent=1))
+    _atomic_write(path, lambda fh: json.dump(jsonable(data), fh, indent=1))
     return path
 
 
@@ -76,6 +124,23 @@ def write_csv(path: str | os.PathLike, rows: list[dict[str, Any]]) -> Path:
     return path
 
 
+def save_figure(fig: Any, path: str | os.PathLike, **kwargs: Any) -> Path:
+    """``fig.savefig`` atomically (a temp file of the same suffix, then rename): a killed run never leaves a
+    truncated PNG."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, **kwargs)
+        os.chmod(tmp, _file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
 def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
     """Write arrays to .npz atomically."""
     path = Path(path)
@@ -83,6 +148,7 @@ def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
     os.close(fd)
     try:
         np.savez_compressed(tmp, **arrays)
+        os.chmod(tmp, _file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -8,6 +8,8 @@ Olfati-Saber, which uses measured neighbour states, loses those states.
 
     python -m experiments.robustness                 # p in {0, .1, .3, .5} x delay in {0, 1, 2}, 300 s
     python -m experiments.robustness --quick         # a 20 s smoke run of a smaller grid
+    python -m experiments.robustness --workers 2     # the cases on a local Ray of 2 CPUs (pip install -e '.[ray]')
+    python -m experiments.robustness --resume --out results/robustness   # continue an interrupted grid
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from experiments.io import output_dir, write_csv, write_json
+from experiments.io import output_dir, save_figure, write_csv, write_json
 from experiments.rollout import run_episode
+from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
 from policies.network import BernoulliLossNetwork, IdealNetwork, LossyDelayedNetwork, Network
 
@@ -44,7 +47,8 @@ def make_policy(name: str, network: Network, seed: int):
 
 
 def run_case(name: str, p: float, delay: int, duration: float | None, safety_radius: float, seed: int,
-             progress: bool) -> dict[str, Any]:
+             progress: bool = False) -> dict[str, Any]:
+    """One case of the grid: the policy ``name`` under loss ``p`` and ``delay`` steps; its row of the table."""
     network = make_network(p, delay)
     policy = make_policy(name, network, seed)
     options = {"duration": duration} if duration is not None else {}
@@ -84,29 +88,59 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     axes[0].legend(fontsize=7)
     fig.suptitle("robustness to packet loss and delay (obstacle scenario)")
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    save_figure(fig, path, dpi=150)
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> Path:
+POLICIES = ("nldmpf", "olfati-saber")
+QUICK = {"loss": [0.0, 0.3], "delay": [0, 1], "duration": 20.0}
+"""``--quick``: a 20 s smoke run of a smaller grid."""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The options, every one checked before the first simulation."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policies", nargs="+", default=["nldmpf", "olfati-saber"])
-    parser.add_argument("--loss", type=float, nargs="+", default=[0.0, 0.1, 0.3, 0.5])
-    parser.add_argument("--delay", type=int, nargs="+", default=[0, 1, 2], help="delays in control steps")
+    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
+    parser.add_argument("--loss", type=float, nargs="+", default=None, help="loss probabilities (default 0 .1 .3 .5)")
+    parser.add_argument("--delay", type=int, nargs="+", default=None, help="delays in control steps (default 0 1 2)")
     parser.add_argument("--duration", type=float, default=None, help="simulated time [s] (default 300)")
     parser.add_argument("--safety-radius", type=float, default=1.0,
                         help="centre distance [m] below which two robots count as colliding")
     parser.add_argument("--seed", type=int, default=0, help="seed of the packet losses")
     parser.add_argument("--quick", action="store_true", help="20 s runs of p in {0, 0.3} x delay in {0, 1}")
     parser.add_argument("--out", default="results/robustness")
-    parser.add_argument("--force", action="store_true")
+    add_sweep_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    check_sweep_arguments(parser, args)
+    if args.quick and (args.loss is not None or args.delay is not None):
+        parser.error("--quick sets its own --loss and --delay grid; give either --quick or the grid")
     if args.quick:
-        args.loss, args.delay, args.duration = [0.0, 0.3], [0, 1], args.duration or 20.0
-    out = output_dir(args.out, args.force)
-    rows = [run_case(name, p, delay, args.duration, args.safety_radius, args.seed, not args.no_progress)
+        args.loss, args.delay = QUICK["loss"], QUICK["delay"]
+        args.duration = args.duration if args.duration is not None else QUICK["duration"]
+    args.loss = [0.0, 0.1, 0.3, 0.5] if args.loss is None else args.loss
+    args.delay = [0, 1, 2] if args.delay is None else args.delay
+    if not all(np.isfinite(p) and 0.0 <= p < 1.0 for p in args.loss):
+        parser.error(f"--loss values must be probabilities in [0, 1), got {args.loss}")
+    if any(d < 0 for d in args.delay):
+        parser.error(f"--delay values must be >= 0 control steps, got {args.delay}")
+    if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
+        parser.error(f"--duration must be a positive, finite number of seconds, got {args.duration}")
+    if not (np.isfinite(args.safety_radius) and args.safety_radius > 0):
+        parser.error(f"--safety-radius must be a positive, finite distance, got {args.safety_radius}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = parse_args(argv)
+    out = output_dir(args.out, args.force, args.resume)
+    runs = [Run(f"{name}_p{p:g}_delay{delay}", {"name": name, "p": p, "delay": delay, "duration": args.duration,
+                                                "safety_radius": args.safety_radius, "seed": args.seed})
             for name in args.policies for delay in args.delay for p in args.loss]
+    rows = run_sweep(run_case, runs, out / "runs", workers=args.workers, address=args.address, resume=args.resume,
+                     progress=not args.no_progress, desc="robustness cases")
     write_json(out / "robustness.json", rows)
     write_csv(out / "robustness.csv", rows)
     plot(rows, out / "robustness.png")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import flockenv
-from experiments.io import output_dir, write_csv, write_json
+from experiments.io import output_dir, save_figure, write_csv, write_json
 from experiments.rollout import run_episode
 from policies import NLDMPF
 from policies.nldmpf import SOLVERS
@@ -108,7 +108,7 @@ def plot(rows: list[dict], path: Path, dt: float = 0.3, t_max: float = 15.0) -> 
     fig.suptitle("alpha-lattice irregularity (cf. Fig. 2; dotted: the paper's $J_{q,final}$ 0.24, 0.18)",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    save_figure(fig, path, dpi=150)
     plt.close(fig)
 
 

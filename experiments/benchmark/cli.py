@@ -7,11 +7,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from experiments.benchmark import compare, env, nldmpf, vector  # noqa: F401 - importing registers the sections
+from experiments.benchmark import compare, env, nldmpf, sweep, vector  # noqa: F401 - importing registers them
 from experiments.benchmark.common import SECTIONS, machine_info, write_results
 from experiments.benchmark.others import worker_loop
 
-ORDER = ("env", "nldmpf", "vector", "scale", "compare")
+ORDER = ("env", "nldmpf", "vector", "scale", "compare", "sweep")
 """The order of ``all`` (and of ``--help``); sections registered elsewhere follow."""
 
 
@@ -47,6 +47,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="interpreter that has mpe2 and vmas, run as a worker process (compare; default: this one)")
     parser.add_argument("--torch-threads", type=int, nargs="+", default=[1, 0],
                         help="torch thread counts to time VMAS with; its best counts (compare; 0 = torch's default)")
+    parser.add_argument("--sweep-seeds", type=int, default=8, help="random initial states of the sweep (sweep)")
+    parser.add_argument("--sweep-duration", type=float, default=60.0, help="simulated seconds per run (sweep)")
+    parser.add_argument("--sweep-policies", nargs="+", default=["nldmpf", "olfati-saber"], help="policies (sweep)")
+    parser.add_argument("--sweep-workers", type=int, nargs="+", default=[2], help="Ray workers to time (sweep)")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")

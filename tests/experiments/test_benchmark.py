@@ -50,3 +50,14 @@ def test_mpe2_simple_spread_takes_the_newest_version(monkeypatch):
     names[:] = ["simple_tag_v4"]
     with pytest.raises(ImportError, match="simple_spread"):
         benchmark.mpe2_simple_spread()
+
+
+def test_benchmark_sweep_section_runs_and_agrees(tmp_path):
+    pytest.importorskip("ray")
+    from experiments.benchmark.sweep import bench_sweep
+
+    args = benchmark.parse_args(["sweep", "--sweep-seeds", "2", "--sweep-duration", "0.6", "--sweep-policies",
+                                 "olfati-saber", "--repeats", "1", "--out", str(tmp_path)])
+    result = bench_sweep(args)
+    assert [r["workers"] for r in result["rows"]] == [1, 2]
+    assert all(r["same_summary"] and r["runs"] == 2 for r in result["rows"])

@@ -43,8 +43,10 @@ def test_compare_monte_carlo_resumes(tmp_path):
     seed_files = sorted((out / "seeds").glob("*.json"))
     assert len(seed_files) == 2
     stamp = seed_files[0].stat().st_mtime_ns
-    compare.main(args + ["--force"])  # resumes: finished seeds are not run again
+    assert compare.main(args + ["--resume"]) == out  # finished seeds are not run again
     assert seed_files[0].stat().st_mtime_ns == stamp
+    assert compare.main(args + ["--force"]) == out  # starts over: every seed runs again
+    assert seed_files[0].stat().st_mtime_ns != stamp
 
 
 def test_compare_perturbed_starts_report_the_spread(tmp_path):
@@ -53,7 +55,7 @@ def test_compare_perturbed_starts_report_the_spread(tmp_path):
     rows = json.loads((out / "perturbed.json").read_text())
     d_o = next(r for r in rows if r["metric"] == "d_a_final")
     assert d_o["n"] == 2 and d_o["min"] <= d_o["mean"] <= d_o["max"]
-    runs = [json.loads(p.read_text()) for p in sorted((out / "perturbed").glob("*.json"))]
+    runs = [json.loads(p.read_text())["result"] for p in sorted((out / "perturbed").glob("*.json"))]
     assert [r["perturb_m"] for r in runs] == [1e-3, 1e-3] and runs[0]["d_a_final"] != runs[1]["d_a_final"]
     start = compare.perturbed_initial_states
     a, b, paper = start("obstacles", 1e-3, 0), start("obstacles", 1e-3, 0), start("obstacles", 1e-12, 0)

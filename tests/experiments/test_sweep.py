@@ -1,0 +1,176 @@
+"""experiments.sweep and experiments.io: runs kept as they finish, resumed only with the same settings, the
+same results on Ray as in one process; output folders claimed by one run each."""
+
+import json
+import os
+import stat
+
+import pytest
+
+from experiments import compare, robustness
+from experiments.io import CLAIM_FILE, output_dir, write_json
+from experiments.sweep import Run, run_sweep, settings_difference
+
+CALLS = []
+
+
+def square(x, label="a"):
+    CALLS.append(x)
+    return {"x": x, "square": x * x, "label": label}
+
+
+def failing_at_three(x):
+    if x == 3:
+        raise KeyboardInterrupt  # as Ctrl-C in the middle of a sweep
+    return {"x": x}
+
+
+def runs(n, **extra):
+    return [Run(f"run{x}", {"x": x, **extra}) for x in range(n)]
+
+
+def test_results_in_order_each_kept_with_its_settings(tmp_path):
+    results = run_sweep(square, runs(4), tmp_path, progress=False)
+    assert [r["square"] for r in results] == [0, 1, 4, 9]
+    stored = json.loads((tmp_path / "run2.json").read_text())
+    assert stored["settings"] == {"x": 2} and stored["result"]["square"] == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"run{x}.json" for x in range(4)]  # no temp files
+    assert stat.S_IMODE(os.stat(tmp_path / "run0.json").st_mode) == 0o666 & ~_umask()
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_resume_reuses_identical_runs_only(tmp_path):
+    run_sweep(square, runs(3), tmp_path, progress=False)
+    CALLS.clear()
+    assert [r["x"] for r in run_sweep(square, runs(5), tmp_path, resume=True, progress=False)] == list(range(5))
+    assert CALLS == [3, 4]  # the three finished runs are reused
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_sweep(square, runs(5), tmp_path, progress=False)  # not asked to resume
+    with pytest.raises(ValueError, match=r"run0.json was made with other settings \(label: not set there"):
+        run_sweep(square, runs(5, label="b"), tmp_path, resume=True, progress=False)
+    (tmp_path / "run1.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot resume from .*run1.json"):
+        run_sweep(square, runs(5), tmp_path, resume=True, progress=False)
+
+
+def test_an_interrupted_sweep_keeps_its_finished_runs_and_resumes_to_the_same_result(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(failing_at_three, runs(6), tmp_path / "cut", progress=False)
+    assert sorted(p.name for p in (tmp_path / "cut").iterdir()) == ["run0.json", "run1.json", "run2.json"]
+    resumed = run_sweep(square, runs(6), tmp_path / "cut2", progress=False)
+    for x in range(3):  # what the interrupted sweep kept, resumed with a function that works
+        (tmp_path / "cut2" / f"run{x}.json").unlink()
+        os.replace(tmp_path / "cut" / f"run{x}.json", tmp_path / "cut2" / f"run{x}.json")
+    assert [r["x"] for r in run_sweep(square, runs(6), tmp_path / "cut2", resume=True, progress=False)] == \
+        [r["x"] for r in resumed]
+
+
+def test_settings_difference_names_the_setting():
+    assert settings_difference({"a": 1, "b": None}, {"a": 1, "b": None}) is None
+    assert settings_difference({"duration": 20.0}, {"duration": 5.0}) == "duration: 20.0 there, 5.0 now"
+    assert settings_difference({"perturb_m": "inf"}, {"perturb_m": float("inf")}) is None  # as stored in JSON
+
+
+def test_bad_sweeps_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="unique"):
+        run_sweep(square, [Run("a", {"x": 1}), Run("a", {"x": 2})], tmp_path, progress=False)
+    with pytest.raises(ValueError, match="workers"):
+        run_sweep(square, runs(1), tmp_path, workers=0, progress=False)
+    with pytest.raises(ValueError, match="file name"):
+        Run("../escape", {})
+
+
+def test_on_ray_the_results_are_those_of_one_process(tmp_path):
+    pytest.importorskip("ray")
+    one = run_sweep(square, runs(6), tmp_path / "one", progress=False)
+    two = run_sweep(square, runs(6), tmp_path / "two", workers=2, progress=False)
+    assert one == two
+    for x in range(6):
+        assert (json.loads((tmp_path / "one" / f"run{x}.json").read_text())
+                == json.loads((tmp_path / "two" / f"run{x}.json").read_text()))
+
+
+# ---------------------------------------------------------------------- output folders
+
+
+def test_output_folders_are_claimed_by_one_run_each(tmp_path, capsys):
+    first = output_dir(tmp_path / "out")
+    second = output_dir(tmp_path / "out")  # started while the first one is still empty
+    assert first == tmp_path / "out" and second == tmp_path / "out_2"
+    write_json(first / "summary.json", {"a": 1})
+    (first / "stale.png").write_bytes(b"old")
+    assert output_dir(tmp_path / "out", resume=True) == first and (first / "stale.png").exists()
+    assert output_dir(tmp_path / "out", force=True) == first
+    assert sorted(p.name for p in first.iterdir()) == [CLAIM_FILE]  # emptied: no stale file left
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("precious")
+    with pytest.raises(ValueError, match="not one"):
+        output_dir(foreign, force=True)  # never empty a folder this project did not make
+    assert (foreign / "thesis.tex").exists()
+
+
+# ---------------------------------------------------------------------- the scripts' arguments
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--policies", "bogus"], "invalid choice"),
+    (["--quick", "--loss", "0.2"], "--quick sets its own"),
+    (["--loss", "1.5"], "probabilities"),
+    (["--loss", "nan"], "probabilities"),
+    (["--delay", "-1"], "delay"),
+    (["--seed", "-2"], "--seed"),
+    (["--workers", "0"], "--workers"),
+    (["--resume", "--force"], "choose one"),
+])
+def test_robustness_checks_its_arguments_before_any_run(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        robustness.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--policies", "bogus"], "unknown policy"),
+    (["--seeds", "-2"], "--seeds"),
+    (["--seeds", "2", "--transient-skip", "nan"], "--transient-skip"),
+    (["--seeds", "2", "--duration", "-1"], "--duration"),
+    (["--resume"], "--resume continues"),
+])
+def test_compare_checks_its_arguments_before_any_run(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        compare.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_monte_carlo_resumes_only_with_the_same_settings(tmp_path, capsys):
+    def argv(duration="1"):
+        return ["--policies", "olfati-saber", "--scenario", "free_flocking", "--seeds", "2", "--duration", duration,
+                "--no-progress", "--out", str(tmp_path / "mc")]
+
+    out = compare.main(argv())
+    summary = (out / "montecarlo.csv").read_text()
+    assert sorted(p.name for p in (out / "seeds").iterdir()) == ["olfati-saber_seed0.json", "olfati-saber_seed1.json"]
+    again = compare.main([*argv(), "--resume"])
+    assert again == out and (out / "montecarlo.csv").read_text() == summary
+    with pytest.raises(ValueError, match="duration: 1.0 there, 2.0 now"):
+        compare.main([*argv("2"), "--resume"])
+
+
+def test_robustness_grid_is_the_same_on_ray_and_resumes(tmp_path, capsys):
+    pytest.importorskip("ray")
+    argv = ["--quick", "--duration", "0.6", "--no-progress"]
+    one = robustness.main([*argv, "--out", str(tmp_path / "one")])
+    two = robustness.main([*argv, "--out", str(tmp_path / "two"), "--workers", "2"])
+    rows = [json.loads((out / "robustness.json").read_text()) for out in (one, two)]
+    assert len(rows[0]) == 8 and [r["policy"] for r in rows[0]].count("nldmpf") == 4
+    strip = [[{k: v for k, v in r.items() if k != "wall_time_s"} for r in rs] for rs in rows]
+    assert strip[0] == strip[1]  # the same numbers whatever the number of workers
+    before = (one / "robustness.json").read_text()
+    assert robustness.main([*argv, "--out", str(one), "--resume"]) == one
+    assert (one / "robustness.json").read_text() == before  # every case reused, the same file
+    assert (one / "robustness.png").stat().st_size > 0
