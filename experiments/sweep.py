@@ -86,7 +86,10 @@ def run_sweep(fn: Callable[..., Any], runs: Sequence[Run], folder: str | os.Path
 
 
 def _finished_runs(runs: Sequence[Run], folder: Path, resume: bool) -> dict[str, Any]:
-    """The results of the runs already in ``folder`` (``resume``), checked against their settings."""
+    """The results of the runs already in ``folder`` (``resume``), checked against their settings; removes the
+    temp files a killed sweep left (``.KEY.json.*.tmp``, :mod:`experiments.io`)."""
+    for stale in folder.glob(".*.json.*.tmp"):
+        stale.unlink(missing_ok=True)
     files = {path.stem: path for path in folder.glob("*.json") if not path.name.startswith(".")}
     wanted = {run.key: run for run in runs}
     present = [run.key for run in runs if run.key in files]  # in the order of the runs

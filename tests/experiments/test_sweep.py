@@ -174,3 +174,36 @@ def test_robustness_grid_is_the_same_on_ray_and_resumes(tmp_path, capsys):
     assert robustness.main([*argv, "--out", str(one), "--resume"]) == one
     assert (one / "robustness.json").read_text() == before  # every case reused, the same file
     assert (one / "robustness.png").stat().st_size > 0
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_summary(tmp_path):
+    """A sweep killed with SIGKILL keeps every finished run; --resume completes it to the summary of an
+    uninterrupted sweep (wall times aside)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def argv(out):
+        return [sys.executable, "-m", "experiments.compare", "--policies", "olfati-saber", "--scenario",
+                "free_flocking", "--seeds", "6", "--duration", "8", "--no-progress", "--out", str(out)]
+
+    whole = tmp_path / "whole"
+    subprocess.run(argv(whole), check=True, capture_output=True)
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen(argv(cut), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and len(list((cut / "seeds").glob("*.json"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    kept = sorted(p.name for p in (cut / "seeds").glob("*.json"))
+    assert kept  # the finished runs are there
+    subprocess.run([*argv(cut), "--resume"], check=True, capture_output=True)
+    assert not list((cut / "seeds").glob(".*"))  # a temp file the kill left is gone
+
+    def summary(out):
+        rows = json.loads((out / "montecarlo.json").read_text())
+        return [r for r in rows if r["metric"] != "wall_time_s"]
+
+    assert summary(cut) == summary(whole)
