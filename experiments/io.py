@@ -3,12 +3,14 @@ writes with the usual file mode (0644 under umask 022)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -72,17 +74,25 @@ def _file_mode() -> int:
     return 0o666 & ~umask
 
 
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+@contextlib.contextmanager
+def _replaced_atomically(path: Path, suffix: str) -> Iterator[str]:
+    """A temp file beside ``path`` (``.NAME.XXXX<suffix>``) to write; on success it gets the usual mode and
+    replaces ``path`` in one rename, on any failure it is removed (never a partial ``path``)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            write(fh)
+        yield tmp
         os.chmod(tmp, _file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _atomic_write(path: Path, write) -> None:
+    with _replaced_atomically(path, ".tmp") as tmp, open(tmp, "w", newline="") as fh:
+        write(fh)
 
 
 def jsonable(value: Any) -> Any:
@@ -128,30 +138,14 @@ def save_figure(fig: Any, path: str | os.PathLike, **kwargs: Any) -> Path:
     """``fig.savefig`` atomically (a temp file of the same suffix, then rename): a killed run never leaves a
     truncated PNG."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
+    with _replaced_atomically(path, path.suffix) as tmp:
         fig.savefig(tmp, **kwargs)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 
 def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
     """Write arrays to .npz atomically."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    os.close(fd)
-    try:
+    with _replaced_atomically(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
