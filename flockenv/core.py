@@ -23,7 +23,7 @@ import numpy as np
 
 from flockenv import _kernels, metrics
 from flockenv.neighbours import SEARCHES, Neighbours, concat_neighbours
-from flockenv.observations import Sensed, SensorNoise, flat_observations, local_observations, observation_world, sense
+from flockenv.observations import SensorNoise, flat_observations, local_observations, observation_world, sense
 from flockenv.rewards import TERM_NAMES, reward_terms, reward_weights
 from flockenv.scenarios import initial_states
 from flockenv.settings import SwarmSettings, count
@@ -41,7 +41,6 @@ REWARD_INFO_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
 """The reward terms of :class:`~flockenv.rewards.RewardConfig`, one key each (their sum is the reward)."""
 INFO_KEYS = SWARM_INFO_KEYS + SUMMARY_INFO_KEYS + AGENT_INFO_KEYS + REWARD_INFO_KEYS
 """Every key of ``infos="full"``, at every step and at reset: numbers only (bool, int or float)."""
-_NO_TARGET = np.zeros(2)
 
 
 @dataclass
@@ -79,12 +78,10 @@ class SwarmCore:
         B, N = self.n_swarms, self.n_agents
         self.n_rows = M = B * N
         self.obstacles, self.target = sc.obstacle_array, sc.target_array
-        self._d_l = float(sc.d_l)
         self.u_max = np.asarray(sc.u_max, dtype=float)
         self._u_low = -self.u_max
         self.noise = SensorNoise(settings.position_noise, settings.state_noise)
         self._actuator_noisy = settings.actuator_noise > 0
-        self._sensor_noisy = settings.sensor_noise
         self._world = observation_world(sc, settings.max_obstacles)
         self._reward_weights = reward_weights(settings.reward, sc)
         per_block = max(1, int(block_rows) // N)  # swarms per block
@@ -219,13 +216,19 @@ class SwarmCore:
             return geos[0].nbrs
         return concat_neighbours([geo.nbrs for geo in geos], [rows.start for rows, _ in self.blocks])
 
-    def lattice_irregularity(self) -> list[float]:
-        """J_q (eq. 31) of each swarm's current states (B floats), inf without an edge."""
-        nbrs, N, d = self.neighbours(), self.n_agents, self.scenario.d
+    def lattice_irregularity(self, nbrs: Neighbours | None = None) -> list[float]:
+        """J_q (eq. 31) of each swarm's current states (B floats), inf without an edge; ``nbrs``:
+        :meth:`neighbours`, if known."""
+        nbrs, d = self.neighbours() if nbrs is None else nbrs, self.scenario.d
         if self.n_swarms == 1:
             return [metrics.irregularity_of_distances(nbrs.pair_dist, d)]
-        ends = np.searchsorted(nbrs.pair_i, np.arange(1, self.n_swarms) * N)
-        return [metrics.irregularity_of_distances(part, d) for part in np.split(nbrs.pair_dist, ends)]
+        return [metrics.irregularity_of_distances(part, d) for part in self._by_swarm(nbrs, nbrs.pair_dist)[0]]
+
+    def _by_swarm(self, nbrs: Neighbours, *edge_arrays: np.ndarray) -> list[list[np.ndarray]]:
+        """Each of ``edge_arrays`` (one value per edge of ``nbrs``) split into one part per swarm: the edges are
+        sorted by row, so a swarm's edges are consecutive."""
+        ends = np.searchsorted(nbrs.pair_i, np.arange(1, self.n_swarms) * self.n_agents)
+        return [np.split(values, ends) for values in edge_arrays]
 
     def swarm_metrics(self, j_q: list[float] | None = None, nbrs: Neighbours | None = None) -> list[dict[str, Any]]:
         """The swarm metrics (:data:`SWARM_INFO_KEYS`) of each swarm's current states, one dict of Python numbers
@@ -234,7 +237,7 @@ class SwarmCore:
         :meth:`neighbours`, if known."""
         N, B = self.n_agents, self.n_swarms
         nbrs = self.neighbours() if nbrs is None else nbrs
-        j_q = self.lattice_irregularity() if j_q is None else j_q
+        j_q = self.lattice_irregularity(nbrs) if j_q is None else j_q
         if B == 1:  # the same values from Python scalars (a few microseconds less per step of a small swarm)
             if self.target is not None:
                 cx, cy = (np.add.reduce(self.model.position(self.x), axis=0) / N).tolist()
@@ -247,9 +250,8 @@ class SwarmCore:
                      "connected": metrics.graph_is_connected(N, nbrs.pair_i, nbrs.pair_j),
                      "centroid_to_target": centroid_to_target}]
         n_edges = (np.bincount(nbrs.pair_i // N, minlength=B) // 2).tolist()
-        ends = np.searchsorted(nbrs.pair_i, np.arange(1, B) * N)
-        connected = [metrics.graph_is_connected(N, i - b * N, j - b * N) for b, (i, j) in
-                     enumerate(zip(np.split(nbrs.pair_i, ends), np.split(nbrs.pair_j, ends), strict=True))]
+        connected = [metrics.graph_is_connected(N, i - b * N, j - b * N)
+                     for b, (i, j) in enumerate(zip(*self._by_swarm(nbrs, nbrs.pair_i, nbrs.pair_j), strict=True))]
         if self.target is not None:
             centroid = (np.add.reduce(self.model.position(self.x).reshape(B, N, 2), axis=1) / N).tolist()
             tx, ty = self.target.tolist()
@@ -288,17 +290,16 @@ class SwarmCore:
         s, model = self.settings, self.model
         q = model.position(x)
         nbrs = SEARCHES[s.neighbour_search](q.reshape(-1, self.n_agents, 2), self.scenario.r_c, s.max_neighbours)
-        with_target = self.target is not None
+        world = self._world  # its target is zeros without one, which the kernel ignores
         beta_dist, look, target_dist = _kernels.beta_and_target(  # eqs. 21-22, 17
-            q, self.obstacles, self.target if with_target else _NO_TARGET, with_target, self._d_l)
-        return Geometry(q=q, nbrs=nbrs, beta_dist=beta_dist, look=look if with_target else None,
+            q, world.obstacles, world.target, world.with_target, world.d_l)
+        return Geometry(q=q, nbrs=nbrs, beta_dist=beta_dist, look=look if world.with_target else None,
                         target_dist=target_dist)
 
     def _observe(self, x: np.ndarray, geo: Geometry, generators: list[np.random.Generator]):
         """Observations of the robots ``x`` of some whole swarms (their generators draw the sensor noise)."""
         s = self.settings
-        sensed = sense(x, geo.nbrs.nb_idx, self.noise, generators, self.n_agents) if self._sensor_noisy \
-            else Sensed(x, None, geo.nbrs.nb_idx, False)
+        sensed = sense(x, geo.nbrs.nb_idx, self.noise, generators, self.n_agents)
         if s.obs_mode == "flat":
             return flat_observations(self.model, sensed, geo.beta_dist, self._world)
         return local_observations(self.model, sensed, geo.beta_dist, self._world, self.n_agents, s.dtype)

@@ -350,9 +350,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
                                  f"valid: {list(RESET_OPTIONS)}")
             warnings.warn(f"reset option {key!r} is unknown and ignored; valid: {list(RESET_OPTIONS)}", stacklevel=3)
 
-    def _j_q(self) -> float:
-        """J_q (eq. 31) of the current states."""
-        return metrics.irregularity_of_distances(self._core.neighbours().pair_dist, self.scenario.d)
+    def _j_q(self, nbrs: Neighbours | None = None) -> float:
+        """J_q (eq. 31) of the current states (``nbrs``: their graph, if known)."""
+        nbrs = self._core.neighbours() if nbrs is None else nbrs
+        return metrics.irregularity_of_distances(nbrs.pair_dist, self.scenario.d)
 
     def _check_reset(self, name: str) -> None:
         if not self._started:
@@ -411,7 +412,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     def _swarm_infos(self, nbrs: Neighbours | None = None) -> dict[str, Any]:
         """The swarm metrics of the current states (every agent's info holds them); ``nbrs`` their graph."""
         nbrs = self._core.neighbours() if nbrs is None else nbrs
-        return self._core.swarm_metrics([metrics.irregularity_of_distances(nbrs.pair_dist, self.scenario.d)], nbrs)[0]
+        return self._core.swarm_metrics([self._j_q(nbrs)], nbrs)[0]
 
     def _summary_infos(self, j_q: float) -> dict[str, float]:
         """The ``summary_*`` entries: the episode so far (:data:`SUMMARY_INFO_KEYS`)."""

@@ -42,9 +42,6 @@ class SensorNoise:
     position: float = 0.0
     state: float = 0.0
 
-    def __bool__(self) -> bool:
-        return self.position > 0 or self.state > 0
-
 
 class Sensed(NamedTuple):
     """What M robots sense: their own states ``x`` (M, n), their K nearest neighbours ``nb_idx`` (M, K)

@@ -59,11 +59,6 @@ class SwarmSettings:
     def n_agents(self) -> int:
         return self.scenario.n_agents
 
-    @property
-    def sensor_noise(self) -> bool:
-        """Whether sensed states are noisy."""
-        return self.position_noise > 0 or self.state_noise > 0
-
 
 def make_settings(scenario: str | Scenario = "obstacles", n_agents: int | None = None,
                   initial_states: str | np.ndarray = "auto", obs_mode: str = "flat", dt: float | None = None,

@@ -336,11 +336,12 @@ class BatchedFlockingEnv(VecEnv):
         """``FlockingEnv``'s per-row infos (``infos="full"``, :data:`~flockenv.env.INFO_KEYS`) with
         ``copy_index`` and ``agent_index``."""
         core, N = self._core, self.n_agents
-        j_q = core.lattice_irregularity()
+        nbrs = core.neighbours()  # the blocks' graphs joined once for all three uses
+        j_q = core.lattice_irregularity(nbrs)
         summaries = core.summaries(np.arange(self.n_swarms), j_q)
         per_swarm = [{**swarm, **{key: getattr(summary, key[len("summary_"):]) for key in SUMMARY_INFO_KEYS}}
-                     for swarm, summary in zip(core.swarm_metrics(j_q), summaries, strict=True)]
-        degree = core.neighbours().degree.tolist()
+                     for swarm, summary in zip(core.swarm_metrics(j_q, nbrs), summaries, strict=True)]
+        degree = nbrs.degree.tolist()
         rows = zip(degree, saturated.tolist(), core.saturation_count.tolist(), *core.reward_terms.tolist(),
                    strict=True)
         keys = AGENT_INFO_KEYS + REWARD_INFO_KEYS
