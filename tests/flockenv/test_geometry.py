@@ -15,14 +15,6 @@ from flockenv.geometry import (
 )
 
 
-def brute_distances(q):
-    return np.linalg.norm(q[:, None, :] - q[None, :, :], axis=-1)
-
-
-def random_swarm(seed, n, side):
-    return np.random.default_rng(seed).uniform(0, side, size=(n, 2))
-
-
 def test_sigma_map_hand_values():
     # eps = 10: sigma(z) = (sqrt(1 + 100 |z|^2) - 1) / 10
     #   z = (3, 4): (sqrt(2501) - 1) / 10 = (50.00999900019995 - 1) / 10 = 4.900999900019995
