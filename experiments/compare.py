@@ -21,6 +21,7 @@ still closer than d (see the reference notes). ``--transient-skip 0`` keeps ever
     python -m experiments.compare --seeds 20           # Monte Carlo over random initial states
     python -m experiments.compare --perturb 1e-3       # spread over 8 perturbations of the paper's start
     python -m experiments.compare --policies nldmpf olfati-saber runs/ppo/model.zip
+    python -m experiments.compare --policies nldmpf olfati-saber distilled --seeds 10 --min-separation 2
     python -m experiments.compare --solver exact --animate   # + animation.mp4 / .gif of the runs
 """
 
@@ -34,11 +35,14 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from experiments.io import output_dir, save_figure, write_csv, write_json, write_npz
+from experiments.io import json_float, output_dir, save_figure, write_csv, write_json, write_npz
 from experiments.rollout import EpisodeRecord, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 
-TABLE_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "wall_time_s")
+TABLE_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "collisions", "obstacle_entries",
+              "wall_time_s")
+"""Table 1's columns, J_q_final, the RMS input, the collision counts (samples,
+:func:`flockenv.metrics.collision_counts`) and the wall time."""
 PAPER_TABLE_1 = {
     "nldmpf": {"d_a_final": 6.48, "min_d_a": 6.14, "min_d_o": 5.0, "t_o": 90.9},
     "olfati-saber": {"d_a_final": 6.01, "min_d_a": 5.85, "min_d_o": 3.81, "t_o": 123.9},
@@ -64,8 +68,27 @@ def expand_specs(specs: list[str], solver: str) -> list[str]:
     return list(dict.fromkeys(out))  # each row once
 
 
+def split_spec(spec: str) -> tuple[str | None, str]:
+    """``NAME=SPEC`` -> (NAME, SPEC): a policy under a name of its own (two checkpoints of one run side by side);
+    a plain SPEC -> (None, SPEC). A NAME holds no "/" (so a path with "=" in it stays a path)."""
+    name, sep, rest = spec.partition("=")
+    if sep and name and "/" not in name:
+        return name, rest
+    return None, spec
+
+
 def make_policy(spec: str, scenario: str):
-    """A policy from its name (``nldmpf``, ``nldmpf-original``, ``olfati-saber``) or a saved model's path."""
+    """A policy from its name (``nldmpf``, ``nldmpf-original``, ``olfati-saber``, ``distilled``: the shipped student
+    of the scenario) or a saved model's path (an SB3 ``.zip`` or a student ``.npz``), each also as ``NAME=SPEC``
+    (:func:`split_spec`) to name its rows."""
+    name, spec = split_spec(spec)
+    policy = _make_policy(spec, scenario)
+    if name is not None:
+        policy.name = name
+    return policy
+
+
+def _make_policy(spec: str, scenario: str):
     if spec in NLDMPF_BY_SOLVER.values():
         from policies import NLDMPF
 
@@ -78,6 +101,14 @@ def make_policy(spec: str, scenario: str):
 
         return OlfatiSaber.from_paper()
     check_spec(spec)
+    if spec == "distilled":
+        from policies.learned import pretrained
+
+        return pretrained(scenario)
+    if spec.endswith((".npz", ".json")):
+        from policies.student import load_student
+
+        return load_student(spec)
     from policies.learned import SB3Policy
 
     return SB3Policy.load(spec)
@@ -85,17 +116,27 @@ def make_policy(spec: str, scenario: str):
 
 def check_spec(spec: str) -> None:
     """``ValueError`` for a policy :func:`make_policy` would not know (checked before any run starts)."""
-    known = (*NLDMPF_BY_SOLVER.values(), "olfati-saber", "olfati_saber", "os")
-    if spec not in known and not (spec.endswith(".zip") or Path(spec).exists()):
-        raise ValueError(f"unknown policy {spec!r}: use nldmpf, nldmpf-original, olfati-saber or the path of a "
-                         "saved model (.zip)")
+    spec = split_spec(spec)[1]
+    known = (*NLDMPF_BY_SOLVER.values(), "olfati-saber", "olfati_saber", "os", "distilled")
+    if spec in known:
+        return
+    if spec.endswith((".npz", ".json")):
+        if not (Path(spec).with_suffix(".npz").exists() and Path(spec).with_suffix(".json").exists()):
+            raise ValueError(f"a student is STEM.npz with STEM.json beside it; {spec!r} is not one")
+    elif not (spec.endswith(".zip") or Path(spec).exists()):
+        raise ValueError(f"unknown policy {spec!r}: use nldmpf, nldmpf-original, olfati-saber, distilled or the path "
+                         "of a saved model (an SB3 .zip or a student .npz)")
 
 
 def make_env(policy: Any, scenario: str, initial_states: str | np.ndarray, duration: float | None,
-             transient_skip: float):
+             transient_skip: float, min_separation: float | None = None):
+    """The env ``policy`` reads (its obs_mode, dt and layout) for one run; ``min_separation`` [m]: random initial
+    positions at least that far apart (:attr:`flockenv.scenarios.Scenario.min_separation`)."""
     options: dict[str, Any] = {}
     if duration is not None:
         options["duration"] = duration
+    if min_separation is not None:
+        options["min_separation"] = min_separation
     if policy.dt is not None:
         options["dt"] = policy.dt
     env_kwargs = getattr(policy, "env_kwargs", {})  # e.g. a learned policy's observation layout
@@ -111,11 +152,12 @@ def table_row(name: str, record: EpisodeRecord) -> dict[str, Any]:
 
 
 def run_policies(specs: list[str], scenario: str, initial_states: str, duration: float | None,
-                 transient_skip: float, seed: int, progress: bool) -> list[tuple[str, EpisodeRecord, Any]]:
+                 transient_skip: float, seed: int, progress: bool,
+                 min_separation: float | None = None) -> list[tuple[str, EpisodeRecord, Any]]:
     runs = []
     for spec in specs:
         policy = make_policy(spec, scenario)
-        env = make_env(policy, scenario, initial_states, duration, transient_skip)
+        env = make_env(policy, scenario, initial_states, duration, transient_skip, min_separation)
         record = run_episode(env, policy, seed=seed, progress=progress, desc=policy.name)
         names = [r[0] for r in runs]
         name = policy.name if policy.name not in names else f"{policy.name}_{names.count(policy.name) + 1}"
@@ -132,15 +174,17 @@ def format_value(v: Any) -> str:
 
 
 def print_table(rows: list[dict[str, Any]], with_paper: bool) -> None:
-    header = f"{'policy':<22}" + "".join(f"{k:>12}" for k in TABLE_KEYS)
+    width = {k: max(12, len(k) + 1) for k in TABLE_KEYS}
+    header = f"{'policy':<22}" + "".join(f"{k:>{width[k]}}" for k in TABLE_KEYS)
     print(header)
     print("-" * len(header))
     groups = [PAPER_ROW_OF.get(row["policy"]) for row in rows]
     for k, row in enumerate(rows):
-        print(f"{row['policy']:<22}" + "".join(f"{format_value(row.get(k)):>12}" for k in TABLE_KEYS))
+        print(f"{row['policy']:<22}" + "".join(f"{format_value(row.get(c)):>{width[c]}}" for c in TABLE_KEYS))
         paper = PAPER_TABLE_1.get(groups[k]) if with_paper and groups[k] not in groups[k + 1:] else None
         if paper:  # once, under the last row it compares with
-            print(f"{'  paper (Table 1)':<22}" + "".join(f"{format_value(paper.get(k)):>12}" for k in TABLE_KEYS))
+            print(f"{'  paper (Table 1)':<22}" + "".join(f"{format_value(paper.get(c)):>{width[c]}}"
+                                                          for c in TABLE_KEYS))
 
 
 def plot_distances(runs: list[tuple[str, EpisodeRecord, Any]], path: Path, t_max: float = 200.0) -> None:
@@ -238,12 +282,13 @@ def perturbed_initial_states(scenario: str, sigma: float, seed: int) -> np.ndarr
 
 
 def monte_carlo_run(spec: str, scenario: str, seed: int, duration: float | None, transient_skip: float,
-                    perturb_m: float | None) -> dict[str, Any]:
-    """One run of the Monte Carlo study: the policy ``spec`` from the random initial states of ``seed`` (or,
-    with ``perturb_m``, the paper's perturbed by :func:`perturbed_initial_states`); its Table 1 row."""
+                    perturb_m: float | None, min_separation: float | None = None) -> dict[str, Any]:
+    """One run of the Monte Carlo study: the policy ``spec`` from the random initial states of ``seed`` (at least
+    ``min_separation`` apart, if given; or, with ``perturb_m``, the paper's perturbed by
+    :func:`perturbed_initial_states`); its Table 1 row."""
     policy = make_policy(spec, scenario)
     start = "random" if perturb_m is None else perturbed_initial_states(scenario, perturb_m, seed)
-    env = make_env(policy, scenario, start, duration, transient_skip)
+    env = make_env(policy, scenario, start, duration, transient_skip, min_separation)
     record = run_episode(env, policy, seed=seed, progress=False)
     row = {**table_row(policy.name, record), "seed": seed}
     if perturb_m is not None:
@@ -253,7 +298,8 @@ def monte_carlo_run(spec: str, scenario: str, seed: int, duration: float | None,
 
 def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float | None, transient_skip: float,
                 out: Path, progress: bool, perturb: float | None = None, workers: int = 1,
-                address: str | None = None, resume: bool = False) -> list[dict[str, Any]]:
+                address: str | None = None, resume: bool = False,
+                min_separation: float | None = None) -> list[dict[str, Any]]:
     """Every policy on ``n_seeds`` random initial states, as a sweep (:mod:`experiments.sweep`: ``workers``
     processes of a local Ray or a cluster at ``address``; each run kept in ``out/seeds/`` as it ends;
     ``resume`` continues an interrupted sweep whose settings were the same).
@@ -262,12 +308,14 @@ def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float |
     states with the positions perturbed (:func:`perturbed_initial_states`): the spread of a metric
     that hinges on one close pass (min(d_o)) under tiny changes of the start.
     """
-    runs = []
-    for spec in specs:
-        name = make_policy(spec, scenario).name
+    runs, names = [], [make_policy(spec, scenario).name for spec in specs]
+    twice = sorted({name for name in names if names.count(name) > 1})
+    if twice:
+        raise ValueError(f"policies {twice} appear more than once: name each one, NAME=SPEC")
+    for spec, name in zip(specs, names, strict=True):
         for seed in range(n_seeds):
             settings = {"spec": spec, "scenario": scenario, "seed": seed, "duration": duration,
-                        "transient_skip": transient_skip, "perturb_m": perturb}
+                        "transient_skip": transient_skip, "perturb_m": perturb, "min_separation": min_separation}
             runs.append(Run(f"{_file_safe(name)}_seed{seed}", settings))
     folder = out / ("perturbed" if perturb is not None else "seeds")
     results = run_sweep(monte_carlo_run, runs, folder, workers=workers, address=address, resume=resume,
@@ -278,7 +326,7 @@ def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float |
     rows = []
     for name, seed_rows in per_policy.items():
         for key in TABLE_KEYS:
-            values = np.array([_as_float(r[key]) for r in seed_rows])
+            values = np.array([json_float(r[key]) for r in seed_rows])
             mean, std, low, high = confidence_interval(values)
             finite = values[np.isfinite(values)]
             rows.append({"policy": name, "metric": key, "mean": mean, "std": std, "ci95_low": low,
@@ -292,21 +340,19 @@ def _file_safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "._-" else "_" for c in name).lstrip(".") or "policy"
 
 
-def _as_float(v: Any) -> float:
-    """A metric read back from JSON: null is NaN, "inf" strings parse."""
-    return float("nan") if v is None else float(v)
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Reproduce Table 1 and Figs. 3-4 of the paper.")
     parser.add_argument("--policies", nargs="+", default=["nldmpf", "olfati-saber"],
-                        help="nldmpf, nldmpf-original, olfati-saber and/or paths of saved learned policies (.zip)")
+                        help="nldmpf, nldmpf-original, olfati-saber, distilled (the shipped student) and/or paths of "
+                             "saved learned policies (an SB3 .zip or a student .npz); NAME=SPEC names a policy's rows")
     parser.add_argument("--solver", default="both", choices=[*NLDMPF_BY_SOLVER, "both"],
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
                              "quasi-Newton SQP emulated (row nldmpf-original) or both (default)")
     parser.add_argument("--scenario", default="obstacles", choices=sorted(flockenv.SCENARIOS))
     parser.add_argument("--initial-states", default="paper", choices=["paper", "random"])
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial states")
+    parser.add_argument("--min-separation", type=float, default=None, metavar="M",
+                        help="random initial positions at least M m apart (default: independent draws, as the paper)")
     parser.add_argument("--seeds", type=int, default=0, help="Monte Carlo over this many random initial states")
     parser.add_argument("--perturb", type=float, default=None, metavar="SIGMA",
                         help="spread over --perturb-seeds starts: the paper's initial positions + N(0, SIGMA^2) [m]")
@@ -328,6 +374,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(str(err))
     if args.seeds < 0:
         parser.error(f"--seeds must be >= 0, got {args.seeds}")
+    if args.min_separation is not None and not (np.isfinite(args.min_separation) and args.min_separation >= 0):
+        parser.error(f"--min-separation must be a finite distance >= 0, got {args.min_separation}")
     if not (np.isfinite(args.transient_skip) and args.transient_skip >= 0):
         parser.error(f"--transient-skip must be a finite number of seconds >= 0, got {args.transient_skip}")
     if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
@@ -352,7 +400,8 @@ def run_study(args: argparse.Namespace, specs: list[str], duration: float | None
     """``--seeds`` (Monte Carlo over random starts) or ``--perturb`` (perturbed paper starts): files and a table."""
     n_runs = args.seeds if args.seeds > 0 else args.perturb_seeds
     rows = monte_carlo(specs, args.scenario, n_runs, duration, args.transient_skip, out, progress, args.perturb,
-                       workers=args.workers, address=args.address, resume=args.resume)
+                       workers=args.workers, address=args.address, resume=args.resume,
+                       min_separation=args.min_separation)
     stem = "montecarlo" if args.perturb is None else "perturbed"
     write_json(out / f"{stem}.json", rows)
     write_csv(out / f"{stem}.csv", rows)
@@ -378,7 +427,7 @@ def write_comparison(args: argparse.Namespace, runs: list[tuple[str, EpisodeReco
                    for name, record, env in runs}
     write_json(out / "diagnostics.json", diagnostics)
     for name, record, env in runs:
-        save_trajectory(out / f"trajectory_{name}.npz", record, env)
+        save_trajectory(out / f"trajectory_{_file_safe(name)}.npz", record, env)  # a name may hold "/" or ".."
     plot_distances(runs, out / "fig3_distances.png")
     plot_trajectories(runs, out / "fig4_trajectories.png")
     if args.animate:
@@ -402,7 +451,7 @@ def main(argv: list[str] | None = None) -> Path:
         print(f"\nresults written to {out.resolve()}")
         return out
     runs = run_policies(specs, args.scenario, args.initial_states, duration, args.transient_skip,
-                        args.seed, progress)
+                        args.seed, progress, args.min_separation)
     rows = write_comparison(args, runs, out, progress)
     with_paper = args.scenario == "obstacles" and args.initial_states == "paper" and duration is None
     print(f"\nTable 1 ({args.scenario}, initial states: {args.initial_states}, min_d_a skips the first "

@@ -113,6 +113,11 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+def json_float(value: Any) -> float:
+    """A number as :func:`jsonable` stored it, back as a float: null is NaN, "inf" and "-inf" are infinities."""
+    return float("nan") if value is None else float(value)
+
+
 def write_json(path: str | os.PathLike, data: Any) -> Path:
     """Write JSON atomically (temp file, then rename); NaN -> null, inf -> "inf"."""
     path = Path(path)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from experiments.io import output_dir, save_figure, write_csv, write_json
+from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
 from experiments.rollout import run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
@@ -80,7 +80,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
             for m, delay in enumerate(delays):
                 sel = sorted((r for r in rows if r["policy"] == name and r["delay_steps"] == delay),
                              key=lambda r: r["loss"])
-                ax.plot([r["loss"] for r in sel], [r[key] for r in sel], marker="os^"[m % 3], color=f"C{k}",
+                ax.plot([r["loss"] for r in sel], [json_float(r[key]) for r in sel], marker="os^"[m % 3], color=f"C{k}",
                         linestyle=["-", "--", ":"][m % 3], label=f"{name}, delay {delay}")
         ax.set_xlabel("packet loss probability p")
         ax.set_ylabel(label)

@@ -6,22 +6,27 @@ project's exact-Hessian SQP and the original's quasi-Newton SQP emulated
 (:meth:`policies.sqp.SQPSettings.original`). Writes ``fig2_sqp_iterations.png`` (J_q over
 0-15 s, one panel per solver, as Fig. 2; time axis as the original's plots, whose sample k
 is the state after k + 1 steps), ``jq_series.csv`` and ``summary.json`` and prints the
-numbers beside the paper's.
+numbers beside the paper's. Each (solver, N_SQP) run is a run of a sweep (:mod:`experiments.sweep`), kept
+in ``OUT/runs/`` as it finishes: ``--workers 2`` runs two at once on a local Ray, ``--resume`` continues.
 
     python -m experiments.sqp_iterations [--n-sqp 1 3 10 100] [--solver both] [--duration 50] [--out DIR]
+    python -m experiments.sqp_iterations --workers 2          # the 8 runs on a local Ray of 2 CPUs
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 import flockenv
-from experiments.io import output_dir, save_figure, write_csv, write_json
+from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
 from experiments.rollout import run_episode
+from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies import NLDMPF
 from policies.nldmpf import SOLVERS
 
@@ -43,24 +48,28 @@ OWN_TOL = "own"
 
 
 def run(n_sqp_values: list[int], duration: float, tol: float | None | str = OWN_TOL, progress: bool = True,
-        solvers: tuple[str, ...] = ("exact",), startup: str = "original") -> list[dict]:
-    """One free-flocking run per (solver, N_SQP); ``tol`` None runs all N_SQP iterations."""
-    rows = []
-    for solver in solvers:
-        for n_sqp in n_sqp_values:
-            rows.append(_run_one(solver, n_sqp, duration, tol, progress, startup))
-    return rows
+        solvers: tuple[str, ...] = ("exact",), startup: str = "original", folder: str | Path | None = None,
+        workers: int = 1, address: str | None = None, resume: bool = False) -> list[dict[str, Any]]:
+    """One free-flocking run per (solver, N_SQP), a sweep kept in ``folder`` (default: a temporary one);
+    ``tol`` None runs all N_SQP iterations. Rows with the series ``t`` and ``J_q`` (lists)."""
+    runs = [Run(f"{solver}_nsqp{n_sqp}", {"solver": solver, "n_sqp": n_sqp, "duration": duration, "tol": tol,
+                                          "startup": startup})
+            for solver in solvers for n_sqp in n_sqp_values]
+    with tempfile.TemporaryDirectory(prefix="flockenv_sqp_") as scratch:
+        return run_sweep(run_one, runs, scratch if folder is None else folder, workers=workers, address=address,
+                         resume=resume, progress=progress, desc="N_SQP runs")
 
 
-def _run_one(solver: str, n_sqp: int, duration: float, tol: float | None | str, progress: bool,
-             startup: str) -> dict:
+def run_one(solver: str, n_sqp: int, duration: float, tol: float | None | str, startup: str) -> dict[str, Any]:
+    """The free-flocking run of NLDMPF with ``solver`` and ``n_sqp`` SQP iterations: J_q over time and its
+    values at 5, 10 and 15 s and at the end."""
     policy = NLDMPF.from_paper("free_flocking", n_sqp=n_sqp, solver=solver, startup=startup)
     env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", initial_states="paper",
                                 duration=duration, **policy.env_kwargs)
     if tol != OWN_TOL:
         policy.config = replace(policy.config, sqp=replace(policy.config.sqp, tol=tol))
     sc = env.scenario
-    record = run_episode(env, policy, seed=0, progress=progress, desc=f"{solver} N_SQP={n_sqp}")
+    record = run_episode(env, policy, seed=0, progress=False)
     jq = record.series(sc.d, sc.r_c, sc.obstacle_array, sc.r_beta)["J_q"]
     return {
         "solver": solver,
@@ -73,8 +82,12 @@ def _run_one(solver: str, n_sqp: int, duration: float, tol: float | None | str, 
         "mean_sqp_iterations": float(record.policy_stats["mean_sqp_iterations"]),
         "qp_failures": int(record.policy_stats["qp_failures"]),
         "paper_J_q_final": PAPER_JQ_FINAL.get(n_sqp),
-        "_t": record.t, "_J_q": jq,
+        "t": record.t.tolist(), "J_q": jq.tolist(),
     }
+
+
+SERIES = ("t", "J_q")
+"""The keys of a row's series (not in ``summary.json``)."""
 
 
 def plot(rows: list[dict], path: Path, dt: float = 0.3, t_max: float = 15.0) -> None:
@@ -93,7 +106,8 @@ def plot(rows: list[dict], path: Path, dt: float = 0.3, t_max: float = 15.0) -> 
     fig, axes = plt.subplots(1, len(solvers), figsize=(5.5 * len(solvers), 3.6), squeeze=False, sharey=True)
     for ax, solver in zip(axes[0], solvers, strict=True):
         for k, row in enumerate(r for r in rows if r["solver"] == solver):
-            t, jq = row["_t"][1:] - dt, row["_J_q"][1:]
+            t = np.array([json_float(v) for v in row["t"][1:]]) - dt
+            jq = np.array([json_float(v) for v in row["J_q"][1:]])  # NaN (no edge) came back as None
             keep = t <= t_max
             ax.plot(t[keep], jq[keep], color=f"C{k}", label=f"$N_{{SQP}} = {row['n_sqp']}$")
         for value in (v for v in PAPER_JQ_FINAL.values() if v > 0):
@@ -114,7 +128,8 @@ def plot(rows: list[dict], path: Path, dt: float = 0.3, t_max: float = 15.0) -> 
 
 def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-sqp", type=int, nargs="+", default=[1, 3, 10, 100])
+    parser.add_argument("--n-sqp", type=int, nargs="+", default=list(PAPER_JQ_FINAL), choices=list(PAPER_JQ_FINAL),
+                        help="SQP iterations per control step (the paper's settings exist for 1, 3, 10, 100)")
     parser.add_argument("--duration", type=float, default=50.0, help="simulated time [s] (paper: 50)")
     parser.add_argument("--solver", default="both", choices=[*SOLVERS, "both"],
                         help="NLDMPF's solver: exact-Hessian SQP, the original's quasi-Newton SQP emulated, or both")
@@ -124,19 +139,26 @@ def main(argv: list[str] | None = None) -> Path:
                         help="SQP early-stop tolerance (default: the solvers' own, 1e-4); "
                              "<= 0 runs all N_SQP iterations")
     parser.add_argument("--out", default="results/sqp_iterations")
-    parser.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    add_sweep_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    if any(n < 1 for n in args.n_sqp) or not args.duration > 0:
-        parser.error("--n-sqp values must be >= 1 and --duration positive")
-    out = output_dir(args.out, args.force)
+    check_sweep_arguments(parser, args)
+    if len(set(args.n_sqp)) != len(args.n_sqp):
+        parser.error(f"--n-sqp values must be distinct, got {args.n_sqp}")
+    if not (np.isfinite(args.duration) and args.duration > 0):
+        parser.error(f"--duration must be a positive, finite number of seconds, got {args.duration}")
+    if args.tol is not None and not np.isfinite(args.tol):
+        parser.error(f"--tol must be a finite number, got {args.tol}")
+    out = output_dir(args.out, args.force, args.resume)
     solvers = SOLVERS if args.solver == "both" else (args.solver,)
     tol = OWN_TOL if args.tol is None else (args.tol if args.tol > 0 else None)
-    rows = run(args.n_sqp, args.duration, tol, not args.no_progress, solvers, args.startup)
-    t = rows[0]["_t"]
-    write_csv(out / "jq_series.csv", [{"t": float(tk), **{f"J_q_{r['solver']}_nsqp_{r['n_sqp']}": float(r["_J_q"][k])
-                                                         for r in rows}} for k, tk in enumerate(t)])
-    summary = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+    rows = run(args.n_sqp, args.duration, tol, not args.no_progress, solvers, args.startup, folder=out / "runs",
+               workers=args.workers, address=args.address, resume=args.resume)
+    t = rows[0]["t"]
+    columns = {f"J_q_{r['solver']}_nsqp_{r['n_sqp']}": r["J_q"] for r in rows}
+    write_csv(out / "jq_series.csv", [{"t": float(tk), **{name: json_float(jq[k]) for name, jq in columns.items()}}
+                                      for k, tk in enumerate(t)])
+    summary = [{k: v for k, v in r.items() if k not in SERIES} for r in rows]
     write_json(out / "summary.json", {"runs": summary, "duration_s": args.duration, "tol": tol,
                                       "startup": args.startup})
     plot(rows, out / "fig2_sqp_iterations.png")
@@ -145,8 +167,9 @@ def main(argv: list[str] | None = None) -> Path:
     for r in summary:
         paper = "-" if r["paper_J_q_final"] is None else "~0" if r["paper_J_q_final"] == 0 else \
             f"{r['paper_J_q_final']:.2f}"
-        print(f"{r['solver']:>9} {r['n_sqp']:>6} {r['J_q_5s']:>9.4f} {r['J_q_10s']:>9.4f} {r['J_q_15s']:>9.4f}"
-              f" {r['J_q_final']:>10.2e} {paper:>7} {r['mean_sqp_iterations']:>6.2f} {r['ms_per_agent_step']:>14.2f}")
+        jq = {k: json_float(r[k]) for k in ("J_q_5s", "J_q_10s", "J_q_15s", "J_q_final")}  # NaN without an edge
+        print(f"{r['solver']:>9} {r['n_sqp']:>6} {jq['J_q_5s']:>9.4f} {jq['J_q_10s']:>9.4f} {jq['J_q_15s']:>9.4f}"
+              f" {jq['J_q_final']:>10.2e} {paper:>7} {r['mean_sqp_iterations']:>6.2f} {r['ms_per_agent_step']:>14.2f}")
     print(f"\nresults written to {out.resolve()}")
     return out
 

@@ -12,8 +12,10 @@ finishes, so an interrupted sweep keeps every finished run:
   starts a local Ray with that many CPUs (``ray.init(num_cpus=workers)``) and ``address`` joins an
   existing cluster (``ray start --head`` on one machine, ``ray start --address HEAD:6379`` on the
   others, then ``--address HEAD:6379``); Ray is the optional ``ray`` extra;
-* the results come back in the order of the runs, whatever the number of workers, and a progress bar
-  counts the finished runs.
+* the results come back in the order of the runs, whatever the number of workers, as their run files
+  hold them (JSON values: NaN is None, an infinity "inf"; :func:`experiments.io.json_float` reads such a
+  number back), so that a resumed sweep gives what an uninterrupted one does; a progress bar counts the
+  finished runs.
 
 >>> from experiments.sweep import Run, run_sweep
 >>> results = run_sweep(pow, [Run("a", {"base": 2, "exp": 3})], "/tmp/sweep_doc", resume=True, progress=False)
@@ -71,7 +73,7 @@ def run_sweep(fn: Callable[..., Any], runs: Sequence[Run], folder: str | os.Path
     def keep(run: Run, result: Any) -> None:
         write_json(folder / f"{run.key}.json", {"format": RUN_FILE_FORMAT, "settings": run.settings,
                                                 "result": result})
-        results[run.key] = result
+        results[run.key] = json.loads(json.dumps(jsonable(result)))  # as the file holds it, as a resumed run
         bar.update(1)
 
     try:

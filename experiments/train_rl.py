@@ -14,6 +14,12 @@ experiments.compare --policies nldmpf olfati-saber OUT/model.zip``.
     python -m experiments.train_rl --scenario free_flocking --total-timesteps 1000000 --out /tmp/flockenv_rl/ff
     python -m experiments.train_rl --scenario obstacles --algo sac --n-envs 2 --episode-steps 300 --out runs/sac
     python -m experiments.train_rl --scenario free_flocking --curriculum --curriculum-agents 5 --out runs/cur
+    python -m experiments.train_rl --scenario free_flocking --seeds 0 1 2 --workers 2 --out runs/ppo_seeds
+
+``--seeds S ...`` trains one policy per seed, a sweep (:mod:`experiments.sweep`; ``--workers``, ``--address``,
+``--resume``): each seed's folder is ``OUT/seed_S/`` as above, its result kept in ``OUT/runs/seed_S.json`` when it
+ends, and ``OUT/learning_curves.csv``/``.png`` give the evaluations' mean and spread over the seeds
+(:mod:`experiments.learning_curves`), ``OUT/seeds.csv`` each seed's final numbers.
 
 ``--curriculum`` trains on smaller swarms first (``--curriculum-agents``, in a box scaled to keep
 the robots' density, with as many env copies as keep ``B * N`` rows), then on the full N.
@@ -28,11 +34,13 @@ import inspect
 import json
 import math
 import re
+import shutil
 import textwrap
 import time
 import types
 import typing
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +50,17 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
 import flockenv
-from experiments.io import output_dir, write_json
+from experiments.io import output_dir, write_csv, write_json
+from experiments.learning_curves import learning_curves, seed_table, write_learning_curves
 from experiments.rollout import run_episode
+from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv.rewards import RewardConfig
 from flockenv.vector import BatchedFlockingEnv
 
 ALGOS = ("ppo", "sac")
+STUDENT_STATS_COUNT = 1e12
+"""Weight (in samples) of a student's observation statistics when PPO's VecNormalize continues them: so large that
+they stay the student's (its actor reads the observations as it was taught to)."""
 SUMMARY_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final")
 
 
@@ -116,6 +129,12 @@ class TrainConfig:
     verbose: int = 0
     name: str | None = None
     """Policy name in tables (default: the algo)."""
+    init_student: str | None = None
+    """PPO only: start from a distilled student (STEM.npz of experiments.distill): its actor's weights, network
+    shape and observation statistics (net_arch is the student's; max_neighbours and max_obstacles must be)."""
+    critic_warmup: int = 0
+    """Robot-steps at the start during which only the critic learns (the actor is frozen): with
+    ``init_student``, a fresh critic's first advantages would otherwise undo the student."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -128,6 +147,27 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if not 0.0 < self.curriculum_fraction < 1.0:
             raise ValueError(f"curriculum_fraction must be in (0, 1), got {self.curriculum_fraction}")
+        if self.critic_warmup < 0 or (self.critic_warmup and self.algo != "ppo"):
+            raise ValueError(f"critic_warmup must be >= 0 and needs algo 'ppo', got {self.critic_warmup}")
+        if self.init_student is not None:
+            self.net_arch = list(self.student()[1].net_arch)  # checked now, before any training; its shape
+
+    def student(self) -> tuple[Any, Any, Any, dict[str, Any]] | None:
+        """The ``init_student`` (:func:`policies.student.read_student`), checked against these settings; None
+        without one."""
+        if self.init_student is None:
+            return None
+        from policies.student import read_student
+
+        if self.algo != "ppo" or not self.normalize_obs:
+            raise ValueError("init_student starts PPO from a student: needs algo 'ppo' and normalize_obs")
+        student = read_student(self.init_student)
+        layout = student[3].get("env_kwargs", {})
+        mine = {"max_neighbours": self.max_neighbours, "max_obstacles": self.max_obstacles, "dynamics": self.dynamics}
+        if any(layout.get(k) != v for k, v in mine.items()):
+            raise ValueError(f"init_student {self.init_student} reads the layout {layout}, these settings give "
+                             f"{mine}: set max_neighbours/max_obstacles/dynamics to the student's")
+        return student
 
     # ------------------------------------------------------------------ envs
 
@@ -215,6 +255,32 @@ class TqdmCallback(BaseCallback):
             self.bar = None
 
 
+class CriticWarmupCallback(BaseCallback):
+    """Freezes the actor (its layers, action net and log std) for the updates of the rollouts that start within the
+    first ``steps`` timesteps: those PPO updates train the critic only."""
+
+    def __init__(self, steps: int) -> None:
+        super().__init__()
+        self.steps, self.frozen = int(steps), False
+
+    def _actor_parameters(self) -> list[Any]:
+        policy = self.model.policy
+        return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(), policy.log_std]
+
+    def _on_rollout_start(self) -> None:
+        frozen = self.num_timesteps < self.steps  # for the update that follows this rollout
+        if frozen != self.frozen:
+            self._set_frozen(frozen)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _set_frozen(self, frozen: bool) -> None:
+        for parameter in self._actor_parameters():
+            parameter.requires_grad_(not frozen)
+        self.frozen = frozen
+
+
 class EpisodeMetricsCallback(BaseCallback):
     """Logs the env's episode summary of finished training episodes as ``flocking/<metric>`` (one per copy)."""
 
@@ -269,7 +335,8 @@ def _finite_min(values: list[float]) -> float:
 
 
 class FlockingEvalCallback(BaseCallback):
-    """Every ``eval_freq`` timesteps: deterministic episodes on the full swarm, logged as ``eval/*`` and to a CSV.
+    """At the start and every ``eval_freq`` timesteps: deterministic episodes on the full swarm, logged as ``eval/*``
+    and to a CSV.
 
     Saves the best model so far (by mean episode reward per robot) as ``best_model.zip`` with
     ``best_model_vecnormalize.pkl``.
@@ -283,6 +350,10 @@ class FlockingEvalCallback(BaseCallback):
         self.best = -math.inf
         self.last_eval = 0
         self.results: list[dict[str, float]] = []
+
+    def _on_training_start(self) -> None:
+        if self.eval_freq > 0 and self.num_timesteps == 0 and not self.results:
+            self.evaluate()  # the starting point of the learning curve (a student's, with --init-student)
 
     def _on_step(self) -> bool:
         if self.eval_freq > 0 and self.num_timesteps - self.last_eval >= self.eval_freq:
@@ -331,15 +402,30 @@ class LinearSchedule:
 
 
 def make_model(cfg: TrainConfig, venv: VecNormalize, tensorboard_log: str | None) -> Any:
+    """The SB3 model of ``cfg``; with ``init_student``, PPO starts from the student's actor and ``venv``'s observation
+    statistics from the student's (the critic starts untrained)."""
+    import torch
     from stable_baselines3 import PPO, SAC
 
-    policy_kwargs = {"net_arch": list(cfg.net_arch)}
+    policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch)}
     if cfg.algo == "ppo":
+        student = cfg.student()
+        if student is not None:
+            policy_kwargs = student[1].policy_kwargs()
         policy_kwargs["log_std_init"] = cfg.log_std_init
-        return PPO("MlpPolicy", venv, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
-                   batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                   clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, policy_kwargs=policy_kwargs, seed=cfg.seed,
-                   verbose=cfg.verbose, tensorboard_log=tensorboard_log, device="cpu")
+        model = PPO("MlpPolicy", venv, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
+                    batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                    clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, policy_kwargs=policy_kwargs, seed=cfg.seed,
+                    verbose=cfg.verbose, tensorboard_log=tensorboard_log, device="cpu")
+        if student is not None:
+            weights, stats = student[0].state_dict(), student[2]
+            actor = {k: v for k, v in weights.items() if k.startswith(("mlp_extractor.policy_net.", "action_net."))}
+            model.policy.load_state_dict(actor, strict=False)
+            with torch.no_grad():
+                model.policy.log_std.fill_(cfg.log_std_init)
+            venv.obs_rms.mean, venv.obs_rms.var = stats.mean.copy(), stats.var.copy()
+            venv.obs_rms.count = STUDENT_STATS_COUNT
+        return model
     return SAC("MlpPolicy", venv, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
                learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
                gradient_steps=cfg.gradient_steps, policy_kwargs=policy_kwargs, seed=cfg.seed, verbose=cfg.verbose,
@@ -452,6 +538,8 @@ def _learn_stages(cfg: TrainConfig, out: Path, logger: Any, evaluation: Flocking
         else:
             model.set_env(venv)
         callbacks: list[BaseCallback] = [progress, EpisodeMetricsCallback(), evaluation]
+        if cfg.critic_warmup > 0:
+            callbacks.append(CriticWarmupCallback(cfg.critic_warmup))
         if cfg.checkpoint_freq > 0:
             callbacks.append(CheckpointCallback(max(cfg.checkpoint_freq // venv.num_envs, 1), str(out / "checkpoints"),
                                                 save_vecnormalize=True))
@@ -535,14 +623,65 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(**values)
 
 
+def train_seed(config: dict[str, Any], root: str) -> dict[str, Any]:
+    """One run of a ``--seeds`` sweep: :func:`train` with the :class:`TrainConfig` fields ``config`` into
+    ``ROOT/seed_S`` (emptied first: an interrupted attempt leaves nothing behind); returns the seed, the
+    training record and final comparison of its ``config.json`` and its evaluations (``eval.csv``)."""
+    cfg = TrainConfig(**config)
+    folder = Path(root) / f"seed_{cfg.seed}"
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    train(cfg, folder)
+    record = json.loads((folder / "config.json").read_text())
+    evaluations = []
+    if (folder / "eval.csv").exists():
+        with open(folder / "eval.csv", newline="") as fh:
+            evaluations = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+    return {"seed": cfg.seed, "folder": folder.name, "training": record["training"],
+            "final_comparison": record.get("final_comparison"), "eval": evaluations}
+
+
+def train_seeds(cfg: TrainConfig, seeds: list[int], out: Path, workers: int = 1, address: str | None = None,
+                resume: bool = False) -> list[dict[str, Any]]:
+    """:func:`train_seed` for every seed (``cfg`` with that seed, as a sweep kept in ``OUT/runs``), then
+    ``OUT/learning_curves.csv``/``.png`` (with evaluations) and ``OUT/seeds.csv``; the seeds' results."""
+    runs = [Run(f"seed_{seed}", {"config": asdict(replace(cfg, seed=seed, progress=False))}) for seed in seeds]
+    results = run_sweep(partial(train_seed, root=str(out)), runs, out / "runs", workers=workers, address=address,
+                        resume=resume, progress=cfg.progress, desc="training seeds")
+    if all(result["eval"] for result in results):
+        write_learning_curves({cfg.name or cfg.algo: learning_curves([r["eval"] for r in results])}, out,
+                              title=f"{cfg.name or cfg.algo} on {cfg.scenario}")
+    write_csv(out / "seeds.csv", seed_table(results))
+    return results
+
+
 def main(argv: list[str] | None = None) -> Path:
+    """Train one policy (returns its ``model.zip``) or, with ``--seeds``, one per seed (returns the folder)."""
     p = argparse.ArgumentParser(description="Train a parameter-shared SB3 policy on a flockenv scenario.")
     p.add_argument("--out", required=True, help="output folder (a new one if it already holds results)")
-    p.add_argument("--force", action="store_true", help="write into --out even if it holds results")
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="train one policy per seed (OUT/seed_S), a sweep with learning curves over the seeds")
+    add_sweep_arguments(p)
     add_config_arguments(p)
     a = p.parse_args(argv)
-    cfg = config_from_args(a)
-    out = output_dir(a.out, a.force)
+    check_sweep_arguments(p, a)
+    if a.seeds is None and (a.workers > 1 or a.address is not None or a.resume):
+        p.error("--workers, --address and --resume run a sweep of --seeds; give --seeds")
+    if a.seeds is not None and (any(s < 0 for s in a.seeds) or len(set(a.seeds)) != len(a.seeds)):
+        p.error(f"--seeds must be distinct integers >= 0, got {a.seeds}")
+    try:
+        cfg = config_from_args(a)
+        cfg.stages()
+    except ValueError as err:
+        p.error(str(err))
+    out = output_dir(a.out, a.force, a.resume)
+    if a.seeds is not None:
+        results = train_seeds(cfg, a.seeds, out, a.workers, a.address, a.resume)
+        for row in seed_table(results):
+            print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+        print(f"results written to {out.resolve()}")
+        return out
     model_path = train(cfg, out)
     config = json.loads((out / "config.json").read_text())
     training = config["training"]

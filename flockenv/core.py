@@ -208,6 +208,29 @@ class SwarmCore:
             self.geometries = [self._geometry(self.x[rows]) for rows, _ in self.blocks]
         return self.geometries
 
+    def flat_observations_now(self, max_neighbours: int, max_obstacles: int) -> np.ndarray:
+        """The flat observations (B N, 2 + 6K + 4K_o + 4) of the current states with K = ``max_neighbours``
+        and K_o = ``max_obstacles`` slots, whatever the settings' obs_mode: e.g. a student's input beside the
+        local observation an expert reads. Noise-free sensing only (with sensor noise the env's observations
+        are one draw, which another layout could not share); K at most the settings' (their neighbour search)."""
+        if self.noise.position > 0 or self.noise.state > 0:
+            raise ValueError("flat observations of the current state need noise-free sensing (position_noise "
+                             "and state_noise 0): with noise each layout would need its own draw")
+        have = self.settings.max_neighbours
+        if min(max_neighbours, self.n_agents - 1) > have:
+            raise ValueError(f"max_neighbours={max_neighbours} exceeds the env's {have} neighbour slots: build the "
+                             "env with more")
+        world = observation_world(self.scenario, max_obstacles)
+        parts = []
+        for (rows, _), geo in zip(self.blocks, self.geometry_of_blocks(), strict=True):
+            nb_idx = geo.nbrs.nb_idx[:, :max_neighbours]
+            if nb_idx.shape[1] < max_neighbours:  # slots no robot of so small a swarm can fill
+                pad = np.full((len(nb_idx), max_neighbours - nb_idx.shape[1]), -1, dtype=nb_idx.dtype)
+                nb_idx = np.concatenate([nb_idx, pad], axis=1)
+            sensed = sense(self.x[rows], nb_idx, self.noise, [], self.n_agents)
+            parts.append(flat_observations(self.model, sensed, geo.beta_dist, world))
+        return _concatenate(parts)
+
     def neighbours(self) -> Neighbours:
         """The proximity graph of every swarm's current states (rows of all swarms; each block's own
         :class:`Geometry` counts rows from the block's first)."""

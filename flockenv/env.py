@@ -331,6 +331,16 @@ class FlockingEnv(ParallelEnv, EzPickle):
         values = self._core.stats.summary_one(self._core.steps.item(), self._j_q())
         return metrics.EpisodeSummary(*values, transient_skip=self.transient_skip)
 
+    def flat_observations(self, max_neighbours: int = 6, max_obstacles: int = 2) -> dict[str, np.ndarray]:
+        """The flat observation (``obs_mode="flat"``'s layout with these slots) of every live agent in the current
+        state, whatever this env's ``obs_mode``: e.g. a student's input beside the local observation its NLDMPF
+        expert reads (``experiments.distill``). The same arrays as a flat env with these slots in the same
+        state; noise-free envs only (:meth:`flockenv.core.SwarmCore.flat_observations_now`)."""
+        self._check_reset("flat_observations")
+        obs = self._core.flat_observations_now(settings.count("max_neighbours", max_neighbours, 0),
+                                               settings.count("max_obstacles", max_obstacles, 0))
+        return {a: obs[self.agent_index[a]] for a in self.agents}
+
     def check_action(self, agent: str, action: Any) -> np.ndarray:
         """``action`` of ``agent`` as a float array (m,); ``ValueError`` naming the agent if it is unknown, not
         numeric (complex, None, strings), of the wrong shape or not finite. ``step`` checks every action so."""

@@ -159,6 +159,40 @@ def obstacle_clearance_time(t: np.ndarray, states: np.ndarray, obstacles: np.nda
     return float(t[k[-1]] - t[k[0]])
 
 
+SAFETY_RADIUS = 1.0
+"""Centre distance [m] below which two robots count as colliding (:func:`collision_counts`)."""
+
+
+def collision_counts(t: np.ndarray, states: np.ndarray, obstacles: np.ndarray, safety_radius: float = SAFETY_RADIUS,
+                     transient_skip: float = 5.0) -> dict[str, int]:
+    """Samples of a trajectory (T, N, n) at times t with a collision.
+
+    ``collisions``: samples at which two robot centres are closer than ``safety_radius``, either after the first
+    ``transient_skip`` seconds or, before, closer than that pair started (random starts may place two robots
+    closer than the radius: only their getting closer still counts); ``obstacle_entries``: samples with a robot
+    centre inside an obstacle (|q_i - y_k| < R_k, the beta-agent distance of eq. 21 negative).
+    """
+    t, states = np.asarray(t, dtype=float), np.asarray(states, dtype=float)
+    q = _positions(states)
+    after = t >= t[0] + transient_skip
+    collisions = 0
+    if states.shape[1] <= SERIES_DENSE_MAX_AGENTS:
+        dist, _ = _pair_distance_series(states, safety_radius)
+        close = (dist < safety_radius) & (after[:, None] | (dist < dist[:1]))
+        collisions = int(close.any(axis=1).sum())
+    else:
+        for k in range(len(q)):
+            i, j, dist = neighbour_pairs(q[k], safety_radius, return_distance=True)
+            start = np.linalg.norm(q[0, j] - q[0, i], axis=-1)
+            collisions += bool(np.any(after[k] | (dist < start)))  # after[k] counts only with a close pair
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    entries = 0
+    if len(obstacles):
+        centre = np.linalg.norm(q[:, :, None, :] - obstacles[None, None, :, :2], axis=-1)
+        entries = int((centre < obstacles[:, 2]).any(axis=(1, 2)).sum())
+    return {"collisions": collisions, "obstacle_entries": entries}
+
+
 def rms_input(actions: np.ndarray) -> float:
     """Sum over agents of each agent's RMS input, sum_i sqrt(mean_k |u_ik|^2), actions (T, N, m)."""
     actions = np.asarray(actions, dtype=float)

@@ -62,6 +62,9 @@ class Scenario:
     """Upper corner of the box of random initial positions [m]."""
     init_speed: float = 1.0
     """Random initial speeds are drawn from [-init_speed, init_speed] [m/s]."""
+    min_separation: float = 0.0
+    """Random initial positions at least this far apart [m] (0: independent uniform draws, as Sec. 4,
+    which can place two robots 0.3 m apart; e.g. 2.0 to judge collisions of random starts fairly)."""
     paper_states: str | None = None
     """Name of the shipped file of the original initial states, if any."""
 
@@ -76,6 +79,8 @@ class Scenario:
             raise ValueError(f"d_beta must be finite and >= 0, got {self.d_beta}")
         if not np.isfinite(check_real("init_speed", self.init_speed)) or self.init_speed < 0:
             raise ValueError(f"init_speed must be finite and >= 0, got {self.init_speed}")
+        if not np.isfinite(check_real("min_separation", self.min_separation)) or self.min_separation < 0:
+            raise ValueError(f"min_separation must be finite and >= 0, got {self.min_separation}")
         if self.d >= self.r_c:
             raise ValueError(f"desired distance d={self.d} must be smaller than r_c={self.r_c}")
         u_max = _pair("u_max", self.u_max)
@@ -199,13 +204,22 @@ def paper_initial_states(scenario: Scenario) -> np.ndarray:
     return states
 
 
+MAX_PLACEMENT_DRAWS = 10_000
+"""Draws per robot before :func:`random_initial_states` gives up on ``min_separation``."""
+
+
 def random_initial_states(scenario: Scenario, rng: np.random.Generator, state_dim: int = 5) -> np.ndarray:
     """States drawn as Sec. 4: q in the box, psi in [0, 2 pi], v in [-1, 1], omega = 0.
 
-    For the double integrator (state_dim 4) the velocity is v [cos psi, sin psi].
+    For the double integrator (state_dim 4) the velocity is v [cos psi, sin psi]. With
+    ``scenario.min_separation`` > 0 a robot placed closer than that to an earlier one is drawn again
+    (the same states as without it when no two robots are that close); ``ValueError`` if the box is too
+    small for the swarm.
     """
     n = scenario.n_agents
     q = rng.uniform(scenario.init_low, scenario.init_high, size=(n, 2))
+    if scenario.min_separation > 0:
+        q = _separated(q, scenario, rng)
     psi = rng.uniform(0.0, 2.0 * np.pi, size=n)
     v = rng.uniform(-scenario.init_speed, scenario.init_speed, size=n)
     if state_dim == 5:
@@ -213,6 +227,20 @@ def random_initial_states(scenario: Scenario, rng: np.random.Generator, state_di
     if state_dim == 4:
         return np.column_stack([q, v * np.cos(psi), v * np.sin(psi)])
     raise ValueError(f"no random initial states for state dimension {state_dim}")
+
+
+def _separated(q: np.ndarray, scenario: Scenario, rng: np.random.Generator) -> np.ndarray:
+    """``q`` with every robot closer than ``min_separation`` to an earlier one drawn again in the box."""
+    q = q.copy()
+    for i in range(1, len(q)):
+        for _ in range(MAX_PLACEMENT_DRAWS):
+            if np.min(np.linalg.norm(q[:i] - q[i], axis=1)) >= scenario.min_separation:
+                break
+            q[i] = rng.uniform(scenario.init_low, scenario.init_high)
+        else:
+            raise ValueError(f"cannot place {len(q)} robots {scenario.min_separation} m apart in the box "
+                             f"{scenario.init_low}-{scenario.init_high}: widen it or lower min_separation")
+    return q
 
 
 def initial_states(scenario: Scenario, spec: str | np.ndarray, rng: np.random.Generator,

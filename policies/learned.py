@@ -1,4 +1,5 @@
-"""Learned flocking policies: a parameter-shared SB3 model (``experiments/train_rl.py``) and trivial baselines.
+"""Learned flocking policies: a parameter-shared SB3 model (``experiments/train_rl.py``), the distilled students
+(:mod:`policies.student`, :func:`pretrained`) and trivial baselines.
 
 :class:`SB3Policy` loads what ``train_rl`` writes into its output folder::
 
@@ -6,7 +7,12 @@
     vecnormalize.pkl   the VecNormalize observation statistics
     config.json        the training configuration, with the env kwargs used
 
-and acts for every robot with one batched ``model.predict(deterministic=True)`` call on the
+Only the files in the model's own folder are read (a model without its own statistics is refused, never
+given another run's). **An SB3 ``.zip`` and a ``.pkl`` execute code when loaded**: load only models you
+trust. A distilled student (``STEM.npz`` + ``STEM.json``, :func:`policies.student.load_student`, and the
+shipped :func:`pretrained` ones) is plain weights and JSON and runs no code when loaded.
+
+:class:`SB3Policy` acts for every robot with one batched ``model.predict(deterministic=True)`` call on the
 normalised flat observations. ``env_kwargs`` carries the observation layout of training
 (``max_neighbours``, ``max_obstacles``, ``dynamics``) so that ``experiments.compare`` builds a
 matching env; ``dt`` is the training sampling time.
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import json
 import pickle
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +37,16 @@ LAYOUT_KEYS = ("max_neighbours", "max_obstacles", "dynamics")
 """Env kwargs that fix the flat observation layout (and the meaning of the actions)."""
 
 
-def _find_beside(model_path: Path, candidates: list[str]) -> Path | None:
-    for folder in (model_path.parent, model_path.parent.parent):
+def _find_beside(model_path: Path, candidates: list[str], run_folder: bool = False) -> Path | None:
+    """The first of ``candidates`` in the model's own folder (never another folder's: another run's files);
+    ``run_folder``: also the folder above ``checkpoints/`` for a checkpoint of ``train_rl`` (its run's config)."""
+    folders = [model_path.parent]
+    if run_folder and model_path.parent.name == "checkpoints":
+        folders.append(model_path.parent.parent)
+    for folder in folders:
         for name in candidates:
-            path = folder / name
-            if path.exists():
-                return path
+            if (folder / name).exists():
+                return folder / name
     return None
 
 
@@ -74,13 +85,16 @@ class SB3Policy(FlockingPolicy):
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> SB3Policy:
-        """Load ``model.zip`` (or a folder holding it) with the VecNormalize stats and config.json beside it."""
+        """Load ``model.zip`` (or a folder holding it) with the VecNormalize stats and config.json in its folder.
+
+        The zip and the stats are pickles, which run code when loaded: only load models you trust (a
+        distilled student, :func:`policies.student.load_student`, is the safe format)."""
         path = Path(path)
         if path.is_dir():
             path = path / "model.zip"
         if not path.exists():
             raise FileNotFoundError(f"no saved model at {path}")
-        config_path = _find_beside(path, ["config.json"])
+        config_path = _find_beside(path, ["config.json"], run_folder=True)
         config = json.loads(config_path.read_text()) if config_path else {}
         algo = str(config.get("algo", "ppo")).lower()
         from stable_baselines3 import PPO, SAC
@@ -136,9 +150,51 @@ class SB3Policy(FlockingPolicy):
         if not agents:
             return {}
         batch = np.stack([np.asarray(observations[a], dtype=np.float32) for a in agents])
-        actions, _ = self.sb3_model.predict(self.normalize(batch), deterministic=True)
-        actions = np.clip(np.asarray(actions, dtype=np.float64).reshape(len(agents), -1), self.low, self.high)
-        return dict(zip(agents, actions, strict=True))
+        return dict(zip(agents, self.act_batch(batch), strict=True))
+
+    def act_batch(self, observations: np.ndarray) -> np.ndarray:
+        """The deterministic inputs (M, m) for M flat observations (M, D) (no env needed: e.g. a DAgger
+        student acting on ``FlockingEnv.flat_observations()``)."""
+        with _torch_threads(1 if len(observations) < ONE_THREAD_BELOW else None):
+            actions, _ = self.sb3_model.predict(self.normalize(observations), deterministic=True)
+        return np.clip(np.asarray(actions, dtype=np.float64).reshape(len(observations), -1), self.low, self.high)
+
+
+ONE_THREAD_BELOW = 2048
+"""Batches of fewer rows run on one torch thread: a 2 x 256 MLP on one swarm (20 rows) took 25 us per agent-step on
+one thread and 1.9 ms on two while the other core was busy (intra-op threads wait on each other)."""
+
+
+@contextmanager
+def _torch_threads(n: int | None):
+    """torch's intra-op thread count set to ``n`` inside the block (None: unchanged), then restored."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n is not None and n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+PRETRAINED = ("obstacles", "free_flocking")
+"""The scenarios a distilled student ships for (``policies/data/distilled_<scenario>.npz`` + ``.json``)."""
+
+
+def pretrained(scenario: str = "obstacles") -> SB3Policy:
+    """The shipped student distilled from NLDMPF on ``scenario`` (``python -m experiments.distill`` made it; plain
+    weights and JSON, no code runs when loading), named ``distilled``."""
+    from importlib import resources
+
+    from policies.student import load_student
+
+    if scenario not in PRETRAINED:
+        raise ValueError(f"no pretrained policy for scenario {scenario!r}; choose one of {PRETRAINED}")
+    with resources.as_file(resources.files("policies").joinpath("data", f"distilled_{scenario}.npz")) as path:
+        return load_student(path, name="distilled")
 
 
 class ZeroPolicy(FlockingPolicy):

@@ -162,6 +162,11 @@ class NLDMPF(FlockingPolicy):
         return s
 
     def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
+        """u*_{i,k|k} of every agent in ``observations`` (Algorithm 1, lines 2-11), committing its plan U*_{i,k}.
+
+        Nothing of the plan's first input is used again (the warm start and the plans neighbours receive are
+        shifted, eq. 4), so the controller's next step depends on the state reached, not on which input was
+        applied: a DAgger student may drive while NLDMPF labels every step (``experiments.distill``)."""
         self._check_bound()
         start = time.perf_counter()
         agents = list(observations)

@@ -24,6 +24,10 @@ CASES = {  # name: (policy factory, scenario, steps, env options)
     "os_obs": (OlfatiSaber.from_paper, "obstacles", 300, {"dt": 0.02}),
     "os_ff": (OlfatiSaber.from_paper, "free_flocking", 200, {"dt": 0.02}),
 }
+TOLERANCE = {"nldmpf_orig": 1e-4}
+"""Looser where the run amplifies rounding: the emulated quasi-Newton SQP (BFGS from the identity) moves the
+states of nldmpf_orig by 1.2e-5 after 5 steps when the start moves by one ulp (measured), and by 1.8e-6 on
+another CPU (AMD EPYC) than the one that recorded it. Every other case: 1e-10."""
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -36,8 +40,9 @@ def test_rollout_matches_the_stored_reference(name):
     policy.reset(env)
     while env.agents:
         obs, rewards, _, _, _ = env.step(policy.act(obs))
-    np.testing.assert_allclose(env.states, REFERENCE[name]["states"], rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(list(rewards.values()), REFERENCE[name]["rewards"], rtol=1e-10, atol=1e-10)
+    tol = TOLERANCE.get(name, 1e-10)
+    np.testing.assert_allclose(env.states, REFERENCE[name]["states"], rtol=tol, atol=tol)
+    np.testing.assert_allclose(list(rewards.values()), REFERENCE[name]["rewards"], rtol=tol, atol=tol)
 
 
 ENV_REFERENCE = np.load(Path(__file__).parent / "data" / "reference_env_rollouts.npz")

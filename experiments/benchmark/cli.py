@@ -7,11 +7,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from experiments.benchmark import compare, env, nldmpf, sweep, vector  # noqa: F401 - importing registers them
+from experiments.benchmark import compare, env, nldmpf, student, sweep, vector  # noqa: F401 - importing registers them
 from experiments.benchmark.common import SECTIONS, machine_info, write_results
 from experiments.benchmark.others import worker_loop
 
-ORDER = ("env", "nldmpf", "vector", "scale", "compare", "sweep")
+ORDER = ("env", "nldmpf", "student", "vector", "scale", "compare", "sweep")
 """The order of ``all`` (and of ``--help``); sections registered elsewhere follow."""
 
 
@@ -51,6 +51,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sweep-duration", type=float, default=60.0, help="simulated seconds per run (sweep)")
     parser.add_argument("--sweep-policies", nargs="+", default=["nldmpf", "olfati-saber"], help="policies (sweep)")
     parser.add_argument("--sweep-workers", type=int, nargs="+", default=[2], help="Ray workers to time (sweep)")
+    parser.add_argument("--student", default=None, help="student .npz to time (student; default: the shipped one)")
+    parser.add_argument("--student-steps", type=int, default=200, help="control steps of the obstacle run (student)")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")

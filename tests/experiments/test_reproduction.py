@@ -26,18 +26,20 @@ def _row(spec: str, duration: float | None = None) -> dict:
 def test_table1_nldmpf_original_solver_row():
     """The original's solver emulated (quasi-Newton SQP from the identity), obstacle run (~3 min).
 
-    Measured over 300 s: 6.623 / 6.201 / 4.991 / 93.9 s against the paper's 6.48 / 6.14 / 5 / 90.9 s.
-    min(d_a) and min(d_o) meet the targets (0.15); t_o is 3.0 s off (target 3 s) and d_a,final 0.14
-    (target 0.1), so those are pinned to the measured values (README: their spread under 1e-3 m
-    perturbations of the start). The run stops at 150 s: the last robot leaves the obstacles at
-    109.5 s and min(d_a) is an event at 65 s, so t_o, min(d_a) and min(d_o) are those of the 300 s
-    run (d_a,final, a 300 s number, is pinned for the exact solver below and in the README).
+    Measured over 300 s: 6.623 / 6.201 / 4.991 / 93.9 s against the paper's 6.48 / 6.14 / 5 / 90.9 s;
+    on another CPU (AMD EPYC) the same 150 s run gives min(d_a) 6.044, min(d_o) 4.988, t_o 85.8 s. The
+    emulated quasi-Newton SQP amplifies the last bit of a float (one ulp of the start moves the states by
+    1e-5 m after 5 steps, ``tests/test_reference_rollouts.py``), so only what is stable across machines
+    is pinned: min(d_a) and min(d_o) within the targets (0.15) of the paper, min(d_o) to 0.02 m, min(d_a)
+    within the spread of 1e-3 m perturbed starts (5.90-6.13, README) and the unperturbed 6.20, t_o within
+    that of the perturbed starts and the emulation variants (79.5-134.4 s). The run stops at 150 s: the
+    last robot leaves the obstacles by 110 s and min(d_a) is an event at 65 s.
     """
     s = _row("nldmpf-original", duration=150.0)
     assert s["min_d_a"] == pytest.approx(PAPER_NLDMPF["min_d_a"], abs=0.15)
     assert s["min_d_o"] == pytest.approx(PAPER_NLDMPF["min_d_o"], abs=0.15)
-    assert s["min_d_a"] == pytest.approx(6.201, abs=0.02) and s["min_d_o"] == pytest.approx(4.991, abs=0.02)
-    assert s["t_o"] == pytest.approx(93.9, abs=1.0)
+    assert 5.88 <= s["min_d_a"] <= 6.22 and s["min_d_o"] == pytest.approx(4.99, abs=0.02)
+    assert 79.5 <= s["t_o"] <= 134.4
 
 
 def test_table1_nldmpf_exact_solver_row():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -111,6 +112,15 @@ def test_train_writes_model_stats_config_and_logs(tmp_path, capsys):
     rows = json.loads((table / "summary.json").read_text())
     assert rows[0]["policy"] == "ppo" and rows[0]["d_a_final"] > 0
 
+    # only the model's own folder is read: a copy elsewhere never picks up this run's (or another's) files
+    (out / "elsewhere").mkdir()
+    shutil.copy(path, out / "elsewhere" / "model.zip")
+    stray = SB3Policy.load(out / "elsewhere" / "model.zip")
+    assert stray.obs_rms is None and stray.config == {}
+    checkpoint = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[0]
+    restored = SB3Policy.load(checkpoint)  # a checkpoint: its run's config.json, its own statistics
+    assert restored.name == "ppo" and restored.obs_rms is not None
+
 
 def test_curriculum_keeps_rows_and_trains(tmp_path):
     cfg = tiny_config(n_agents=6, curriculum=True, total_timesteps=768)
@@ -180,3 +190,42 @@ def test_cli_has_one_option_per_config_field():
     with pytest.raises(SystemExit):
         parser.parse_args(["--algo", "dqn"])
     assert "Robot-steps" in parser.format_help() and ":class:" not in parser.format_help()
+
+
+def test_ppo_from_a_student_starts_with_its_actions(tmp_path):
+    """--init-student: PPO's actor is the student's (same inputs for the same observations, through the
+    VecNormalize statistics it starts from), its critic fresh; a layout other than the student's is refused."""
+    from experiments.distill import save_student
+    from policies.student import ObsStats, StudentSpec, load_student, make_student
+
+    spec = StudentSpec(obs_dim=2 + 6 * 4 + 4 * 2 + 4, net_arch=(32, 32))
+    stats = ObsStats(np.linspace(-1, 1, spec.obs_dim), np.linspace(0.5, 2.0, spec.obs_dim))
+    layout = {"max_neighbours": 4, "max_obstacles": 2, "dynamics": "unicycle"}
+    path = save_student(tmp_path / "student", make_student(spec), spec, stats, {"name": "s", "dt": 0.3,
+                                                                                "env_kwargs": layout})
+    cfg = tiny_config(max_neighbours=4, init_student=str(path))
+    assert cfg.net_arch == [32, 32]  # the student's shape
+    venv = train_rl.make_venv(cfg, 4, 2, seed=0)
+    model = train_rl.make_model(cfg, venv, None)
+    obs = np.random.default_rng(0).normal(size=(5, spec.obs_dim)).astype(np.float32)
+    actions, _ = model.predict(venv.normalize_obs(obs), deterministic=True)
+    np.testing.assert_allclose(actions, load_student(path).act_batch(obs), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="layout"):
+        tiny_config(max_neighbours=6, init_student=str(path))
+    with pytest.raises(ValueError, match="algo 'ppo'"):
+        tiny_config(max_neighbours=4, algo="sac", init_student=str(path))
+
+
+def test_critic_warmup_trains_the_critic_only(tmp_path):
+    import torch
+
+    cfg = tiny_config(total_timesteps=256, critic_warmup=256, eval_freq=0, checkpoint_freq=0, final_eval_episodes=0)
+    initial = train_rl.make_model(cfg, train_rl.make_venv(cfg, 4, 2, seed=0), None).policy.state_dict()
+    trained = PPO.load(train_rl.train(cfg, tmp_path)).policy.state_dict()
+    actor = [k for k in initial if k.startswith(("mlp_extractor.policy_net", "action_net", "log_std"))]
+    critic = [k for k in initial if k.startswith(("mlp_extractor.value_net", "value_net"))]
+    assert actor and critic
+    assert all(torch.equal(initial[k], trained[k]) for k in actor)  # frozen throughout
+    assert not all(torch.equal(initial[k], trained[k]) for k in critic)  # while the critic learned
+    with pytest.raises(ValueError, match="critic_warmup"):
+        tiny_config(algo="sac", critic_warmup=10)

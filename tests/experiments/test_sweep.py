@@ -207,3 +207,82 @@ def test_kill_9_then_resume_gives_the_uninterrupted_summary(tmp_path):
         return [r for r in rows if r["metric"] != "wall_time_s"]
 
     assert summary(cut) == summary(whole)
+
+
+def test_sqp_iterations_is_a_sweep_that_resumes_only_with_the_same_settings(tmp_path, capsys):
+    from experiments import sqp_iterations
+
+    def argv(duration="0.9"):
+        return ["--n-sqp", "1", "3", "--solver", "exact", "--duration", duration, "--no-progress",
+                "--out", str(tmp_path / "fig2")]
+
+    out = sqp_iterations.main(argv())
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["exact_nsqp1.json", "exact_nsqp3.json"]
+    series = (out / "jq_series.csv").read_text()
+    (out / "runs" / "exact_nsqp3.json").unlink()  # as if killed before the second run ended
+    assert sqp_iterations.main([*argv(), "--resume"]) == out
+    assert (out / "jq_series.csv").read_text() == series
+    with pytest.raises(ValueError, match="duration: 0.9 there, 1.2 now"):
+        sqp_iterations.main([*argv("1.2"), "--resume"])
+    for bad, message in ((["--n-sqp", "1", "1"], "distinct"), (["--tol", "nan"], "--tol"),
+                         (["--duration", "inf"], "--duration")):
+        with pytest.raises(SystemExit):
+            sqp_iterations.main([*bad, "--out", str(tmp_path / "bad"), "--no-progress"])
+        assert message in capsys.readouterr().err
+
+
+TINY_RL = ["--scenario", "free_flocking", "--n-agents", "3", "--episode-steps", "10", "--n-envs", "2",
+           "--total-timesteps", "240", "--n-steps", "20", "--batch-size", "60", "--n-epochs", "1", "--eval-freq",
+           "120", "--eval-episodes", "1", "--checkpoint-freq", "0", "--final-eval-episodes", "1", "--no-progress"]
+
+
+def test_rl_seeds_are_a_sweep_the_same_on_ray_with_learning_curves(tmp_path, capsys):
+    pytest.importorskip("ray")
+    from experiments import train_rl
+
+    one = train_rl.main([*TINY_RL, "--seeds", "0", "1", "--out", str(tmp_path / "one")])
+    two = train_rl.main([*TINY_RL, "--seeds", "0", "1", "--workers", "2", "--out", str(tmp_path / "two")])
+    results = [[json.loads((out / "runs" / f"seed_{s}.json").read_text())["result"] for s in (0, 1)]
+               for out in (one, two)]
+    assert [r["eval"] for r in results[0]] == [r["eval"] for r in results[1]]  # the same training on Ray
+    assert results[0][0]["eval"] != results[0][1]["eval"]  # and the seeds differ
+    assert [[e["timesteps"] for e in r["eval"]] for r in results[0]] == [[0, 120, 240, 240]] * 2  # start, ..., end
+    for s in (0, 1):
+        assert (one / f"seed_{s}" / "model.zip").exists() and (one / f"seed_{s}" / "eval.csv").exists()
+    curves = (one / "learning_curves.csv").read_text().splitlines()
+    assert curves[0].startswith("label,timesteps,seeds,mean_reward_mean,mean_reward_std") and len(curves) == 5
+    assert (one / "learning_curves.png").stat().st_size > 0 and (one / "seeds.csv").exists()
+    (one / "runs" / "seed_1.json").unlink()  # seed 1 was cut off: its folder is trained again from scratch
+    (one / "seed_1" / "stale.txt").write_text("from the interrupted attempt")
+    assert train_rl.main([*TINY_RL, "--seeds", "0", "1", "--resume", "--out", str(one)]) == one
+    again = json.loads((one / "runs" / "seed_1.json").read_text())["result"]
+    assert again["eval"] == results[0][1]["eval"] and not (one / "seed_1" / "stale.txt").exists()
+    with pytest.raises(SystemExit):
+        train_rl.main([*TINY_RL, "--workers", "2", "--out", str(tmp_path / "bad")])
+    assert "give --seeds" in capsys.readouterr().err
+
+
+def test_learning_curves_of_sweeps_in_one_figure(tmp_path, capsys):
+    from experiments import learning_curves
+
+    def evaluations(offset):
+        return [[{"timesteps": 100.0 * k, "mean_reward": offset + seed + k, "min_d_a": float("inf") if seed else 2.0}
+                 for k in (1, 2)] for seed in range(3)]
+
+    curves = learning_curves.learning_curves(evaluations(0.0))
+    assert [r["timesteps"] for r in curves] == [100.0, 200.0] and curves[0]["seeds"] == 3
+    assert curves[1]["mean_reward_mean"] == 3.0 and curves[1]["mean_reward_std"] == 1.0  # 2, 3, 4
+    assert (curves[0]["min_d_a_mean"], curves[0]["min_d_a_finite"]) == (2.0, 1.0)  # inf left out, counted
+    for label, offset in (("a", 0.0), ("b", 10.0)):
+        (tmp_path / label / "runs").mkdir(parents=True)
+        for seed, rows in enumerate(evaluations(offset)):
+            write_json(tmp_path / label / "runs" / f"seed_{seed}.json", {"result": {"eval": rows}})
+    out = learning_curves.main([f"first={tmp_path / 'a'}", f"second={tmp_path / 'b'}", "--out",
+                                str(tmp_path / "cmp")])
+    lines = (out / "learning_curves.csv").read_text().splitlines()
+    assert len(lines) == 5 and lines[1].startswith("first,100.0,3.0") and lines[3].startswith("second,100.0")
+    assert (out / "learning_curves.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="different timesteps"):
+        learning_curves.learning_curves([[{"timesteps": 1.0}], [{"timesteps": 2.0}]])
+    with pytest.raises(FileNotFoundError, match="not the folder"):
+        learning_curves.sweep_evaluations(tmp_path)

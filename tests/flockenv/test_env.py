@@ -588,3 +588,30 @@ def test_minimal_infos_same_steps_fewer_entries():
     assert i2["robot_0"] == {k: i1["robot_0"][k] for k in SUMMARY_INFO_KEYS}
     with pytest.raises(ValueError, match="infos"):
         flockenv.parallel_env(infos="some")
+
+
+@pytest.mark.parametrize("scenario, n_agents", [("obstacles", 20), ("free_flocking", 10), ("free_flocking", 4)])
+def test_flat_observations_of_a_local_env_are_a_flat_envs(scenario, n_agents):
+    """One state, both layouts: the flat observations a local env gives are those of a flat env in the same states
+    (bit for bit), also for a swarm too small to fill the K = 6 slots."""
+    local = flockenv.parallel_env(scenario=scenario, n_agents=n_agents, obs_mode="local", dtype="float64",
+                                  initial_states="random")
+    flat = flockenv.parallel_env(scenario=scenario, n_agents=n_agents, obs_mode="flat", initial_states="random")
+    _, _ = local.reset(seed=3)
+    expected, _ = flat.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        mine = local.flat_observations()
+        assert set(mine) == set(expected)
+        for agent in local.agents:
+            np.testing.assert_array_equal(mine[agent], expected[agent])
+        actions = {a: rng.uniform(-1, 1, 2) for a in local.agents}
+        local.step(actions)
+        expected, *_ = flat.step(actions)
+    assert local.flat_observations(4, 1)[local.agents[0]].shape == (2 + 6 * 4 + 4 + 4,)
+    noisy = flockenv.parallel_env(scenario=scenario, obs_mode="local", position_noise=0.1)
+    noisy.reset(seed=0)
+    with pytest.raises(ValueError, match="noise-free"):
+        noisy.flat_observations()
+    with pytest.raises(RuntimeError, match="before reset"):
+        flockenv.parallel_env(scenario=scenario).flat_observations()

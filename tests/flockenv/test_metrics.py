@@ -206,3 +206,25 @@ def test_paper_obstacle_initial_J_q_and_d_a():
     assert metrics.lattice_irregularity(x0, d=7.0, r_c=8.4) == pytest.approx(1.2073121745116995, abs=1e-9)
     assert metrics.min_agent_distance(x0, r_c=8.4) == pytest.approx(5.001492719651503, abs=1e-9)
     assert len(metrics.edge_distances(x0, 8.4)) == 2 * 26
+
+
+def test_collision_counts_by_hand(monkeypatch):
+    """Three robots at t = 0, 2, 4, 6, 8 s (transient_skip 5 s): robots 0 and 1 start 0.5 m apart (closer than the
+    1 m radius, so not a collision at first), close to 0.4 m at t = 2 (closer than they started: a collision),
+    open to 0.6 m at t = 4 (below the radius but before 5 s and not closer than the start: none) and stay 0.6 m
+    apart at t = 6 and 8 (after 5 s: collisions). Robot 2 enters the obstacle (centre (20, 0), R 2) at t = 6 only."""
+    t = np.array([0.0, 2.0, 4.0, 6.0, 8.0])
+    gaps = [0.5, 0.4, 0.6, 0.6, 0.6]
+    x2 = [30.0, 30.0, 30.0, 21.0, 25.0]
+    states = np.zeros((5, 3, 5))
+    for k in range(5):
+        states[k, 1, 0] = gaps[k]
+        states[k, 2, 0] = x2[k]
+    obstacles = np.array([[20.0, 0.0, 2.0]])
+    expected = {"collisions": 3, "obstacle_entries": 1}
+    assert metrics.collision_counts(t, states, obstacles, 1.0, 5.0) == expected
+    assert metrics.collision_counts(t, states, obstacles, 1.0, 0.0) == {"collisions": 5, "obstacle_entries": 1}
+    assert metrics.collision_counts(t, states, np.zeros((0, 3)), 0.3, 5.0) == {"collisions": 0,
+                                                                               "obstacle_entries": 0}
+    monkeypatch.setattr(metrics, "SERIES_DENSE_MAX_AGENTS", 0)  # the kd-tree path of large swarms
+    assert metrics.collision_counts(t, states, obstacles, 1.0, 5.0) == expected

@@ -107,3 +107,21 @@ def test_options_and_validation():
         free_flocking(n_agents=0)
     with pytest.raises(ValueError, match="dt"):
         free_flocking(dt=-0.1)
+
+
+def test_min_separation_redraws_only_close_robots():
+    sc = obstacles(n_agents=60)
+    plain = random_initial_states(sc, np.random.default_rng(4))
+    gaps = np.linalg.norm(plain[:, None, :2] - plain[None, :, :2], axis=-1)[np.triu_indices(60, 1)]
+    assert gaps.min() < 1.0  # independent draws put two of 60 robots within 1 m
+    apart = random_initial_states(sc.with_options(min_separation=2.0), np.random.default_rng(4))
+    gaps = np.linalg.norm(apart[:, None, :2] - apart[None, :, :2], axis=-1)[np.triu_indices(60, 1)]
+    assert gaps.min() >= 2.0
+    kept = np.all(apart[:, :2] == plain[:, :2], axis=1)
+    assert kept[0] and kept.sum() >= 30  # only robots too close to an earlier one moved (psi, v: later draws)
+    loose = random_initial_states(sc.with_options(min_separation=1e-9), np.random.default_rng(4))
+    np.testing.assert_array_equal(loose[:, :2], plain[:, :2])  # nobody that close: the same positions
+    with pytest.raises(ValueError, match="cannot place 60 robots 10.0 m apart"):
+        random_initial_states(sc.with_options(min_separation=10.0), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="min_separation"):
+        obstacles(min_separation=-1.0)

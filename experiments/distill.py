@@ -1,0 +1,399 @@
+"""Distil NLDMPF into a parameter-shared student by imitation: behaviour cloning, then DAgger.
+
+Round 0 (behaviour cloning): NLDMPF (the expert, :class:`policies.NLDMPF` with the paper's settings) flies
+``--episodes`` episodes: the paper's start and random starts of random swarm sizes (``--agents LOW HIGH``, the
+start box scaled to keep the robots' density, robots at least ``--min-separation`` apart) and, in the obstacle
+scenario, obstacle layouts jittered about the paper's (``--obstacle-jitter``). Every robot-step gives a sample:
+the robot's flat observation (:meth:`flockenv.env.FlockingEnv.flat_observations`, the student's input) and the
+expert's input (the label). The student (:mod:`policies.student`: an SB3 ``ActorCriticPolicy``, 2 x 256 tanh by
+default) is fitted to the labels (mean squared error of its mean action).
+
+Rounds 1, 2, ... (DAgger, Ross et al. 2011): the student drives; each robot applies the expert's input with
+probability beta_r = ``beta0 * beta_decay^(r-1)`` and the student's otherwise, NLDMPF labels every robot-step of
+the states so reached (it keeps its own plans as in closed loop: its warm start and the plans it broadcasts are
+its own, whatever was applied), the data set grows and the student is trained on all of it.
+
+Every episode is a run of a sweep (:mod:`experiments.sweep`: ``--workers N`` on a local Ray, ``--resume``), its
+samples in ``OUT/data/KEY.npz``; the student of each round is ``OUT/students/round_R.npz`` (+ ``.json``), the
+last also ``OUT/student.npz``; ``OUT/distill.json`` records every round (samples, beta, losses, the episodes'
+metrics and collisions, wall times). ``--ship`` also writes the final student into the package
+(``policies/data/distilled_<scenario>``, what :func:`policies.learned.pretrained` loads).
+
+    python -m experiments.distill --scenario obstacles --rounds 6 --workers 2 --ship      # the shipped students
+    python -m experiments.distill --scenario free_flocking --episodes 24 --workers 2 --ship
+    python -m experiments.distill --scenario free_flocking --rounds 2 --episodes 4 --duration 15 --quick-train
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import flockenv
+from experiments.io import output_dir, write_json, write_npz
+from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
+from flockenv import metrics
+from policies.student import (
+    CRITIC_PREFIXES,
+    STUDENT_FORMAT,
+    ObsStats,
+    StudentSpec,
+    file_sha256,
+    make_student,
+    read_student,
+)
+
+TARGETS = ("action", "plan2")
+"""What the student imitates: the expert's applied input u*_{k|k} (``action``) or the mean of the first two inputs
+of its plan (``plan2``: without the period-2 alternation of NLDMPF's torque between neighbours)."""
+EVAL_SEEDS_BELOW = 10_000
+"""Training episodes use seeds from here on, so that compare's ``--seeds`` (0, 1, ...) are unseen starts."""
+
+
+@dataclass
+class DistillConfig:
+    """Settings of one distillation (written to ``distill.json``)."""
+
+    scenario: str = "obstacles"
+    rounds: int = 4
+    """Data rounds: round 0 behaviour cloning (the expert drives), then DAgger rounds."""
+    episodes: int = 12
+    """Expert episodes per round (the first from the paper's start, the others random)."""
+    duration: float | None = None
+    """Simulated seconds per episode (default: the scenario's, 300 s / 50 s)."""
+    short_episodes: int = 0
+    """Further random-start episodes per round of ``short_duration`` each: the first seconds after a random start
+    (robots close together at random speeds, where a student collides) are 5 s of a 300 s episode otherwise."""
+    short_duration: float = 20.0
+    agents: tuple[int, int] = (8, 40)
+    """Swarm sizes of the random episodes, drawn uniformly in [LOW, HIGH]."""
+    min_separation: float = 2.0
+    """Random initial positions at least this far apart [m]."""
+    obstacle_jitter: float = 3.0
+    """Half the random episodes move every obstacle centre by U(-j, j) per coordinate [m] (0: the paper's layout)."""
+    beta0: float = 0.5
+    beta_decay: float = 0.5
+    target: str = "action"
+    """What the student imitates (:data:`TARGETS`)."""
+    net_arch: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
+    gradient_steps: int = 3000
+    """Adam steps per round (on all the data so far)."""
+    batch_size: int = 2048
+    learning_rate: float = 1e-3
+    validation: float = 0.05
+    """Share of each round's samples held out for the validation loss."""
+    max_neighbours: int = 6
+    max_obstacles: int = 2
+    seed: int = 0
+    torch_threads: int = 2
+    extra_scenario: dict[str, Any] = field(default_factory=dict)
+    """Further scenario fields of every episode (e.g. a shorter ``dt`` is not allowed: NLDMPF runs at 0.3 s)."""
+
+    def __post_init__(self) -> None:
+        flockenv.make_scenario(self.scenario)
+        low, high = self.agents
+        if self.short_episodes < 0 or not (math.isfinite(self.short_duration) and self.short_duration > 0):
+            raise ValueError(f"short_episodes must be >= 0 and short_duration positive and finite, got "
+                             f"{self.short_episodes}, {self.short_duration}")
+        if not (2 <= low <= high) or self.rounds < 1 or self.episodes < 1:
+            raise ValueError(f"need 2 <= agents LOW <= HIGH, rounds >= 1 and episodes >= 1; got agents "
+                             f"{self.agents}, rounds {self.rounds}, episodes {self.episodes}")
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        for name in ("beta0", "beta_decay"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("min_separation", "obstacle_jitter"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"duration must be positive and finite, got {self.duration}")
+        if not 0.0 < self.validation < 0.5 or self.gradient_steps < 1 or self.batch_size < 1:
+            raise ValueError("validation must be in (0, 0.5), gradient_steps and batch_size >= 1")
+
+    def beta(self, round_: int) -> float:
+        """The probability that a robot applies the expert's input in round ``round_`` (1 in round 0)."""
+        return 1.0 if round_ == 0 else self.beta0 * self.beta_decay ** (round_ - 1)
+
+    def episode_settings(self, round_: int) -> list[dict[str, Any]]:
+        """The settings of round ``round_``'s episodes (seeded by the round: the same every time)."""
+        base = flockenv.make_scenario(self.scenario)
+        rng = np.random.default_rng([self.seed, round_])
+        episodes = []
+        for e in range(self.episodes + self.short_episodes):
+            short = e >= self.episodes
+            paper = e == 0 and base.paper_states is not None
+            n = base.n_agents if paper else int(rng.integers(self.agents[0], self.agents[1] + 1))
+            options: dict[str, Any] = dict(self.extra_scenario)
+            if not paper:
+                low, high = np.asarray(base.init_low, float), np.asarray(base.init_high, float)
+                centre, half = (low + high) / 2, (high - low) / 2 * math.sqrt(n / base.n_agents)
+                options.update(n_agents=n, init_low=(centre - half).tolist(), init_high=(centre + half).tolist(),
+                               min_separation=self.min_separation)
+                if base.obstacles and self.obstacle_jitter > 0 and e % 2 == 1:
+                    shift = rng.uniform(-self.obstacle_jitter, self.obstacle_jitter, (len(base.obstacles), 2))
+                    rows = np.asarray(base.obstacles, float)
+                    rows[:, :2] += shift
+                    options["obstacles"] = rows.tolist()
+            if short:
+                options["duration"] = self.short_duration
+            elif self.duration is not None:
+                options["duration"] = self.duration
+            episodes.append({"scenario": self.scenario, "initial_states": "paper" if paper else "random",
+                             "seed": EVAL_SEEDS_BELOW + 1000 * round_ + e, "scenario_options": options})
+        return episodes
+
+
+# ---------------------------------------------------------------------- expert episodes
+
+
+def expert_episode(scenario: str, initial_states: str, seed: int, scenario_options: dict[str, Any], beta: float,
+                   student_sha256: str | None, max_neighbours: int, max_obstacles: int, data_dir: str,
+                   key: str) -> dict[str, Any]:
+    """One episode of a round: NLDMPF labels every robot-step; each robot applies the label with probability
+    ``beta``, the student's input (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs``
+    (S, D) float32 flat observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input
+    of its plan) and returns the sample count, the episode's metrics and collision counts."""
+    from policies import NLDMPF
+    from policies.student import load_student
+
+    start = time.perf_counter()
+    expert = NLDMPF.from_paper(scenario)
+    env = flockenv.parallel_env(scenario=scenario, obs_mode="local", initial_states=initial_states, dt=expert.dt,
+                                **expert.env_kwargs, **scenario_options)
+    student = None
+    if student_sha256 is not None and beta < 1.0:
+        student = load_student(Path(data_dir) / "students" / f"{student_sha256}.npz")
+    rng = np.random.default_rng([seed, 1])
+    observations, _ = env.reset(seed=seed)
+    expert.reset(env)
+    obs_rows, action_rows, plan_rows = [], [], []
+    while env.agents:
+        flat = env.flat_observations(max_neighbours, max_obstacles)
+        labels = expert.act(observations)
+        agents = list(observations)
+        x = np.stack([flat[a] for a in agents])
+        u = np.stack([labels[a] for a in agents])
+        idx = [expert.index[a] for a in agents]
+        obs_rows.append(x)
+        action_rows.append(u)
+        plan_rows.append(expert.plans[idx, 1])
+        applied = u
+        if student is not None:
+            mine = rng.random(len(agents)) >= beta
+            applied = np.where(mine[:, None], student.act_batch(x), u)
+        observations, *_ = env.step(dict(zip(agents, applied, strict=True)))
+    write_npz(Path(data_dir) / f"{key}.npz", obs=np.concatenate(obs_rows).astype(np.float32),
+              action=np.concatenate(action_rows).astype(np.float32), plan1=np.concatenate(plan_rows).astype(np.float32))
+    t, states, _ = env.trajectory()
+    summary = env.episode_summary().as_dict()
+    summary.update(metrics.collision_counts(t, states, env.scenario.obstacle_array))
+    return {"samples": int(sum(len(x) for x in obs_rows)), "n_agents": env.scenario.n_agents,
+            "summary": summary, "qp_failures": int(expert.stats()["qp_failures"]),
+            "wall_time_s": time.perf_counter() - start}
+
+
+# ---------------------------------------------------------------------- training
+
+
+def load_data(files: list[Path], target: str) -> tuple[np.ndarray, np.ndarray]:
+    """The samples of ``files`` as (observations, labels) (``target``: :data:`TARGETS`)."""
+    xs, ys = [], []
+    for path in files:
+        with np.load(path, allow_pickle=False) as data:
+            xs.append(data["obs"])
+            ys.append(data["action"] if target == "action" else 0.5 * (data["action"] + data["plan1"]))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg: DistillConfig,
+                seed: int) -> dict[str, float]:
+    """Adam on the mean squared error between the student's mean action and the labels ``y``, ``gradient_steps``
+    minibatches drawn from ``x``, a share ``validation`` held out; the final training and validation losses."""
+    import torch
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(x))
+    n_val = max(1, int(len(x) * cfg.validation))
+    val, train = order[:n_val], order[n_val:]
+    xt = torch.from_numpy(stats.normalize(x))
+    yt = torch.from_numpy(np.asarray(y, dtype=np.float32))
+    actor = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+    optimiser = torch.optim.Adam(actor, lr=cfg.learning_rate)
+
+    def mean_action(batch: torch.Tensor) -> torch.Tensor:
+        return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(batch)))
+
+    policy.set_training_mode(True)
+    losses = []
+    for step in range(cfg.gradient_steps):
+        rows = torch.from_numpy(train[rng.integers(0, len(train), cfg.batch_size)])
+        loss = torch.mean((mean_action(xt[rows]) - yt[rows]) ** 2)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if step >= cfg.gradient_steps - 100:
+            losses.append(loss.item())
+    policy.set_training_mode(False)
+    with torch.no_grad():
+        rows = torch.from_numpy(val)
+        val_loss = float(torch.mean((mean_action(xt[rows]) - yt[rows]) ** 2))
+        label_var = float(torch.mean(torch.var(yt[rows], dim=0)))
+    return {"train_loss": float(np.mean(losses)), "val_loss": val_loss, "label_variance": label_var}
+
+
+def save_student(path: str | Path, policy: Any, spec: StudentSpec, stats: ObsStats, meta: dict[str, Any]) -> Path:
+    """``STEM.npz`` (weights, observation statistics) and ``STEM.json`` (spec, normalisation, ``meta``: at least
+    ``name``, ``dt`` and ``env_kwargs``), atomically (:mod:`policies.student`); returns the ``.npz`` path."""
+    path = Path(path).with_suffix(".npz")
+    arrays = {f"param/{k}": v.detach().cpu().numpy() for k, v in policy.state_dict().items()
+              if not k.startswith(CRITIC_PREFIXES)}  # the actor only: imitation never trains the critic
+    write_npz(path, obs_mean=stats.mean, obs_var=stats.var, **arrays)
+    write_json(path.with_suffix(".json"), {"format": STUDENT_FORMAT, "spec": asdict(spec),
+                                           "clip_obs": stats.clip_obs, "epsilon": stats.epsilon, **meta})
+    return path
+
+
+# ---------------------------------------------------------------------- the loop
+
+
+def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None = None, resume: bool = False,
+            progress: bool = True) -> Path:
+    """Behaviour cloning then DAgger as the module docstring says; returns ``OUT/student.npz``."""
+    import torch
+
+    torch.set_num_threads(max(1, cfg.torch_threads))
+    sc = flockenv.make_scenario(cfg.scenario)
+    spec = StudentSpec(obs_dim=2 + 6 * cfg.max_neighbours + 4 * cfg.max_obstacles + 4,
+                       action_high=tuple(float(v) for v in sc.u_max), net_arch=tuple(cfg.net_arch),
+                       activation=cfg.activation)
+    meta = {"name": "distilled", "dt": sc.dt, "scenario": cfg.scenario, "obs_mode": "flat",
+            "env_kwargs": {"max_neighbours": cfg.max_neighbours, "max_obstacles": cfg.max_obstacles,
+                           "dynamics": "unicycle"}, "distill": asdict(cfg)}
+    for folder in (out / "data" / "students", out / "students"):
+        folder.mkdir(parents=True, exist_ok=True)
+    policy, student_sha, files, record = make_student(spec), None, [], {"config": asdict(cfg), "rounds": []}
+    earlier = {}  # the record of the rounds an interrupted run finished (their wall times)
+    if resume and (out / "distill.json").exists():
+        earlier = {r["round"]: r for r in json.loads((out / "distill.json").read_text())["rounds"]}
+    for r in range(cfg.rounds):
+        beta = cfg.beta(r)
+        runs = [Run(f"round{r}_episode{e}", {**settings, "beta": beta, "student_sha256": student_sha if r else None,
+                                             "max_neighbours": cfg.max_neighbours,
+                                             "max_obstacles": cfg.max_obstacles, "key": f"round{r}_episode{e}"})
+                for e, settings in enumerate(cfg.episode_settings(r))]
+        start = time.perf_counter()
+        episodes = run_sweep(partial(expert_episode, data_dir=str(out / "data")), runs, out / "runs",
+                             workers=workers, address=address, resume=resume, progress=progress,
+                             desc=f"round {r} episodes (beta {beta:g})")
+        collect_s = time.perf_counter() - start
+        files += [out / "data" / f"{run.key}.npz" for run in runs]
+        student_path = out / "students" / f"round_{r}.npz"
+        start = time.perf_counter()
+        data_keys = [f.stem for f in files]
+        reused = resume and student_path.exists() and student_path.with_suffix(".json").exists()
+        if reused:
+            policy_, _, stats_, stored = read_student(student_path)  # trained before the interruption, if on this data
+            reused = stored["fit"].get("data") == data_keys
+            if reused:
+                policy, stats, fit = policy_, stats_, stored["fit"]
+        if not reused:
+            x, y = load_data(files, cfg.target)
+            stats = ObsStats.of(x)
+            fit = fit_student(policy, stats, x, y, cfg, seed=1000 * cfg.seed + r)
+            fit["samples"], fit["data"] = int(len(x)), data_keys
+            save_student(student_path, policy, spec, stats, {**meta, "name": "bc" if r == 0 else "dagger",
+                                                             "round": r, "fit": fit})
+        train_s = time.perf_counter() - start
+        if r in earlier and reused:
+            collect_s, train_s = earlier[r]["collect_wall_s"], earlier[r]["train_wall_s"]
+        student_sha = file_sha256(student_path)  # the next round's episodes load it by this name
+        for suffix in (".npz", ".json"):
+            shutil.copyfile(student_path.with_suffix(suffix), out / "data" / "students" / f"{student_sha}{suffix}")
+        record["rounds"].append({"round": r, "beta": beta, **fit, "collect_wall_s": collect_s,
+                                 "train_wall_s": train_s, "episodes": episodes})
+        bad = sum(e["summary"]["collisions"] > 0 or e["summary"]["obstacle_entries"] > 0 for e in episodes)
+        print(f"round {r}: beta {beta:g}, {fit['samples']} samples, loss {fit['train_loss']:.4f} (validation "
+              f"{fit['val_loss']:.4f}, label variance {fit['label_variance']:.4f}), {bad}/{len(episodes)} episodes "
+              f"with a collision; {collect_s:.0f} s of episodes, {train_s:.0f} s of training")
+        write_json(out / "distill.json", record)
+    return save_student(out / "student.npz", policy, spec, stats, {**meta, "fit": fit})
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, DistillConfig]:
+    """The options (every one checked before the first episode) and the :class:`DistillConfig` they make."""
+    d = DistillConfig()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default=d.scenario, choices=sorted(flockenv.SCENARIOS))
+    p.add_argument("--rounds", type=int, default=d.rounds, help="round 0 behaviour cloning, then DAgger rounds")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="expert episodes per round")
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds per episode (default: scenario's)")
+    p.add_argument("--short-episodes", type=int, default=d.short_episodes,
+                   help="further random-start episodes per round, of --short-duration each (the start-up transient)")
+    p.add_argument("--short-duration", type=float, default=d.short_duration)
+    p.add_argument("--agents", type=int, nargs=2, default=list(d.agents), metavar=("LOW", "HIGH"),
+                   help="swarm sizes of the random episodes")
+    p.add_argument("--min-separation", type=float, default=d.min_separation)
+    p.add_argument("--obstacle-jitter", type=float, default=d.obstacle_jitter)
+    p.add_argument("--beta0", type=float, default=d.beta0, help="expert share of round 1 (halved every round)")
+    p.add_argument("--target", default=d.target, choices=TARGETS)
+    p.add_argument("--net-arch", type=int, nargs="+", default=list(d.net_arch))
+    p.add_argument("--gradient-steps", type=int, default=d.gradient_steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--quick-train", action="store_true", help="300 gradient steps per round (smoke runs)")
+    p.add_argument("--ship", action="store_true",
+                   help="also write the student into the package (policies/data/distilled_<scenario>)")
+    p.add_argument("--out", default="results/distill")
+    add_sweep_arguments(p)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    check_sweep_arguments(p, args)
+    if args.seed < 0:
+        p.error(f"--seed must be >= 0, got {args.seed}")
+    try:
+        cfg = DistillConfig(scenario=args.scenario, rounds=args.rounds, episodes=args.episodes,
+                            duration=args.duration, short_episodes=args.short_episodes,
+                            short_duration=args.short_duration, agents=tuple(args.agents),
+                            min_separation=args.min_separation,
+                            obstacle_jitter=args.obstacle_jitter, beta0=args.beta0, target=args.target,
+                            net_arch=tuple(args.net_arch),
+                            gradient_steps=300 if args.quick_train else args.gradient_steps,
+                            batch_size=args.batch_size, learning_rate=args.learning_rate, seed=args.seed)
+    except ValueError as err:
+        p.error(str(err))
+    return args, cfg
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args, cfg = parse_args(argv)
+    out = output_dir(args.out, args.force, args.resume)
+    start = time.perf_counter()
+    path = distill(cfg, out, args.workers, args.address, args.resume, not args.no_progress)
+    print(f"distilled in {time.perf_counter() - start:.0f} s")
+    if args.ship:
+        from importlib import resources
+
+        policy, spec, stats, meta = read_student(path)
+        shipped = save_student(Path(str(resources.files("policies").joinpath("data"))) /
+                               f"distilled_{cfg.scenario}", policy, spec, stats, {**meta, "name": "distilled"})
+        print(f"shipped as {shipped}")
+    print(f"student written to {path.resolve()} (compare it: python -m experiments.compare --policies nldmpf "
+          f"olfati-saber {path} --scenario {cfg.scenario})")
+    return path
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,100 @@
+"""experiments.distill: behaviour cloning and DAgger of NLDMPF, end to end on a small task."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from experiments import compare, distill, train_rl  # noqa: E402
+from experiments.rollout import run_episode  # noqa: E402
+from policies.learned import RandomPolicy, ZeroPolicy  # noqa: E402
+from policies.student import load_student  # noqa: E402
+
+SMALL = ["--scenario", "free_flocking", "--rounds", "4", "--episodes", "12", "--duration", "30", "--agents", "6", "10",
+         "--gradient-steps", "1500", "--batch-size", "1024", "--no-progress"]
+"""A small distillation: 4 rounds (behaviour cloning, 3 DAgger rounds) of 12 free-flocking episodes of 30 s
+(about 3 minutes on 2 cores; with 8 episodes a round the student still collided now and then)."""
+
+
+def evaluate(policy, seeds, duration=30.0):
+    """J_q,final, min d_a and the collision counts of ``policy`` on free flocking from random starts."""
+    rows = []
+    for seed in seeds:
+        env = compare.make_env(policy, "free_flocking", "random", duration, 5.0, min_separation=2.0)
+        rows.append(run_episode(env, policy, seed=seed, progress=False).summary)
+    return rows
+
+
+def test_config_is_checked_before_any_episode(capsys):
+    for argv, message in ((["--agents", "9", "3"], "agents"), (["--target", "x"], "invalid choice"),
+                          (["--beta0", "2"], "beta0"), (["--seed", "-1"], "--seed")):
+        with pytest.raises(SystemExit):
+            distill.main([*argv, "--out", "/nonexistent/never"])
+        assert message in capsys.readouterr().err
+    rounds = distill.DistillConfig(scenario="obstacles", episodes=6)
+    settings = rounds.episode_settings(1)
+    assert settings == rounds.episode_settings(1) and settings != rounds.episode_settings(2)  # seeded by round
+    assert settings[0]["initial_states"] == "paper" and settings[0]["scenario_options"] == {}
+    assert all(s["seed"] >= distill.EVAL_SEEDS_BELOW for s in settings)  # never compare's --seeds 0, 1, ...
+    assert all(8 <= s["scenario_options"]["n_agents"] <= 40 for s in settings[1:])
+    assert sum("obstacles" in s["scenario_options"] for s in settings) == 3  # every other random episode
+    assert [rounds.beta(r) for r in range(4)] == [1.0, 0.5, 0.25, 0.125]
+    with_short = distill.DistillConfig(scenario="obstacles", episodes=6, short_episodes=4, short_duration=15.0)
+    short = with_short.episode_settings(1)
+    assert short[:6] == settings  # the long episodes stay as they were: a run can --resume with short ones added
+    assert [s["scenario_options"]["duration"] for s in short[6:]] == [15.0] * 4
+    assert all(s["initial_states"] == "random" for s in short[6:]) and len({s["seed"] for s in short}) == 10
+    with pytest.raises(ValueError, match="short_episodes"):
+        distill.DistillConfig(short_episodes=-1)
+
+
+@pytest.mark.slow
+def test_a_small_distillation_beats_zero_random_and_same_budget_ppo(tmp_path, capsys):
+    path = distill.main([*SMALL, "--out", str(tmp_path / "distill")])
+    out = path.parent
+    record = json.loads((out / "distill.json").read_text())
+    rounds = record["rounds"]
+    assert [r["beta"] for r in rounds] == [1.0, 0.5, 0.25, 0.125]
+    samples = [r["samples"] for r in rounds]
+    assert samples[0] < samples[1] < samples[2] < samples[3]  # the data set grows by every round's labelled states
+    assert rounds[-1]["val_loss"] < 0.8 * rounds[-1]["label_variance"]  # better than the labels' mean
+    student = load_student(path)
+    seeds = [0, 1, 2]
+    (tmp_path / "ppo").mkdir()
+    ppo = train_rl.train(train_rl.TrainConfig(scenario="free_flocking", total_timesteps=samples[-1], n_envs=2,
+                                              episode_steps=100, eval_freq=0, checkpoint_freq=0, final_eval_episodes=0,
+                                              progress=False, scenario_options={"min_separation": 2.0}),
+                         tmp_path / "ppo")
+    from policies.learned import SB3Policy
+
+    results = {name: evaluate(policy, seeds) for name, policy in
+               (("student", student), ("zero", ZeroPolicy()), ("random", RandomPolicy(0)),
+                ("ppo", SB3Policy.load(ppo)))}
+    jq = {name: np.mean([r["J_q_final"] for r in rows]) for name, rows in results.items()}
+    collisions = {name: sum(r["collisions"] for r in rows) for name, rows in results.items()}
+    min_da = {name: np.mean([r["min_d_a"] for r in rows]) for name, rows in results.items()}
+    print(jq, collisions, min_da)
+    baselines = ("zero", "random", "ppo")
+    assert all(jq["student"] < 0.5 * jq[name] for name in baselines), jq  # lattice: J_q (eq. 32)
+    # Safety (measured: student 0 collisions, min d_a 3.78 m; zero 57 / 0.29, random 10 / 0.98, PPO 12 / 1.40)
+    assert all(collisions["student"] < 0.5 * collisions[name] for name in baselines), collisions
+    assert all(min_da["student"] > 1.5 * min_da[name] for name in baselines), min_da
+
+
+def test_resume_reuses_episodes_and_refits_a_student_whose_data_changed(tmp_path):
+    tiny = ["--scenario", "free_flocking", "--rounds", "1", "--episodes", "2", "--duration", "3", "--agents", "3", "4",
+            "--quick-train", "--no-progress", "--out", str(tmp_path / "d")]
+    path = distill.main(tiny)
+    first = json.loads((path.parent / "distill.json").read_text())["rounds"][0]
+    episode = path.parent / "runs" / "round0_episode1.json"
+    stamp = episode.stat().st_mtime_ns
+    assert distill.main([*tiny, "--resume"]) == path  # nothing changed: the episodes and the student are reused
+    again = json.loads((path.parent / "distill.json").read_text())["rounds"][0]
+    assert again["train_loss"] == first["train_loss"] and episode.stat().st_mtime_ns == stamp
+    distill.main([*tiny, "--resume", "--short-episodes", "1", "--short-duration", "1.5"])
+    more = json.loads((path.parent / "distill.json").read_text())["rounds"][0]
+    assert episode.stat().st_mtime_ns == stamp  # the long episodes are reused ...
+    assert more["samples"] == first["samples"] + more["episodes"][2]["samples"]  # ... one more added
+    assert more["data"] == ["round0_episode0", "round0_episode1", "round0_episode2"]  # ... and the student refitted
