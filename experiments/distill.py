@@ -19,7 +19,7 @@ last also ``OUT/student.npz``; ``OUT/distill.json`` records every round (samples
 metrics and collisions, wall times). ``--ship`` also writes the final student into the package
 (``policies/data/distilled_<scenario>``, what :func:`policies.learned.pretrained` loads).
 
-    python -m experiments.distill --scenario obstacles --rounds 6 --workers 2 --ship      # the shipped students
+    python -m experiments.distill --scenario obstacles --rounds 6 --short-episodes 36 --workers 2 --ship  # shipped
     python -m experiments.distill --scenario free_flocking --episodes 24 --workers 2 --ship
     python -m experiments.distill --scenario free_flocking --rounds 2 --episodes 4 --duration 15 --quick-train
 """

@@ -79,8 +79,8 @@ def test_compare_names_two_copies_of_one_policy_apart(tmp_path):
 
 
 def test_the_shipped_students_meet_their_targets_from_the_paper_starts():
-    """The README's rows of ``distilled`` (issue 15's targets where they are met: the obstacle student's
-    min(d_a) of 5.41 m misses 5.5 m, so it is held to 5.3 m); each run takes a few seconds."""
+    """The README's rows of ``distilled`` against issue 15's targets from the paper's starts (measured:
+    obstacles 5.78 / 4.60 / 88.2 s, free flocking J_q,final 0.001); each run takes a few seconds."""
     from experiments.rollout import run_episode
     from policies.learned import PRETRAINED, pretrained
 
@@ -93,7 +93,7 @@ def test_the_shipped_students_meet_their_targets_from_the_paper_starts():
         s = record.summary
         assert s["collisions"] == 0 and s["obstacle_entries"] == 0, (scenario, s)
         if scenario == "obstacles":
-            assert s["min_d_a"] >= 5.3 and s["min_d_o"] >= 4.0 and s["t_o"] <= 110.0, s
+            assert s["min_d_a"] >= 5.5 and s["min_d_o"] >= 4.0 and s["t_o"] <= 110.0, s
         else:
             final = record.states[-1][:, :2]
             assert s["J_q_final"] <= 0.05 and flockenv.metrics.is_connected(final, env.scenario.r_c), s
