@@ -47,6 +47,7 @@ from policies.student import (
     STUDENT_FORMAT,
     ObsStats,
     StudentSpec,
+    actor_parameters,
     file_sha256,
     make_student,
     read_student,
@@ -229,8 +230,7 @@ def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg:
     val, train = order[:n_val], order[n_val:]
     xt = torch.from_numpy(stats.normalize(x))
     yt = torch.from_numpy(np.asarray(y, dtype=np.float32))
-    actor = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
-    optimiser = torch.optim.Adam(actor, lr=cfg.learning_rate)
+    optimiser = torch.optim.Adam(actor_parameters(policy), lr=cfg.learning_rate)
 
     def mean_action(batch: torch.Tensor) -> torch.Tensor:
         return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(batch)))

@@ -56,6 +56,7 @@ from experiments.rollout import run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv.rewards import RewardConfig
 from flockenv.vector import BatchedFlockingEnv
+from policies.student import ACTOR_PREFIXES, actor_parameters
 
 ALGOS = ("ppo", "sac")
 STUDENT_STATS_COUNT = 1e12
@@ -264,8 +265,7 @@ class CriticWarmupCallback(BaseCallback):
         self.steps, self.frozen = int(steps), False
 
     def _actor_parameters(self) -> list[Any]:
-        policy = self.model.policy
-        return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(), policy.log_std]
+        return [*actor_parameters(self.model.policy), self.model.policy.log_std]
 
     def _on_rollout_start(self) -> None:
         frozen = self.num_timesteps < self.steps  # for the update that follows this rollout
@@ -419,7 +419,7 @@ def make_model(cfg: TrainConfig, venv: VecNormalize, tensorboard_log: str | None
                     verbose=cfg.verbose, tensorboard_log=tensorboard_log, device="cpu")
         if student is not None:
             weights, stats = student[0].state_dict(), student[2]
-            actor = {k: v for k, v in weights.items() if k.startswith(("mlp_extractor.policy_net.", "action_net."))}
+            actor = {k: v for k, v in weights.items() if k.startswith(ACTOR_PREFIXES)}
             model.policy.load_state_dict(actor, strict=False)
             with torch.no_grad():
                 model.policy.log_std.fill_(cfg.log_std_init)

@@ -29,6 +29,13 @@ ACTIVATIONS = ("tanh", "relu")
 CRITIC_PREFIXES = ("mlp_extractor.value_net.", "value_net.")
 """Parameters of the critic, which a student file leaves out (imitation trains the actor only; PPO fine-tuning
 starts its critic afresh)."""
+ACTOR_PREFIXES = ("mlp_extractor.policy_net.", "action_net.")
+"""Parameters of the actor's mean action: what imitation trains and PPO fine-tuning starts from."""
+
+
+def actor_parameters(policy: Any) -> list[Any]:
+    """The parameters of an ``ActorCriticPolicy``'s mean action (:data:`ACTOR_PREFIXES`; not ``log_std``)."""
+    return [p for name, p in policy.named_parameters() if name.startswith(ACTOR_PREFIXES)]
 
 
 @dataclass(frozen=True)
@@ -141,5 +148,5 @@ def file_sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-__all__ = ["CRITIC_PREFIXES", "STUDENT_FORMAT", "StudentSpec", "ObsStats", "make_student", "read_student",
-           "load_student", "file_sha256"]
+__all__ = ["ACTOR_PREFIXES", "CRITIC_PREFIXES", "STUDENT_FORMAT", "actor_parameters", "StudentSpec", "ObsStats",
+           "make_student", "read_student", "load_student", "file_sha256"]
