@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.compare import confidence_interval
 from experiments.io import output_dir, save_figure, write_csv
 
 CURVE_METRICS = ("mean_reward", "J_q_final", "min_d_a", "min_d_o", "t_o", "rms_input")
@@ -47,8 +48,7 @@ def learning_curves(evaluations: Sequence[Sequence[dict[str, float]]]) -> list[d
         for key in (k for k in CURVE_METRICS if k in step[0]):
             values = np.array([r[key] for r in step], dtype=float)
             finite = values[np.isfinite(values)]
-            row[f"{key}_mean"] = float(finite.mean()) if len(finite) else math.nan
-            row[f"{key}_std"] = float(finite.std(ddof=1)) if len(finite) > 1 else math.nan
+            row[f"{key}_mean"], row[f"{key}_std"], _, _ = confidence_interval(values)  # over the finite values
             row[f"{key}_min"] = float(finite.min()) if len(finite) else math.nan
             row[f"{key}_max"] = float(finite.max()) if len(finite) else math.nan
             row[f"{key}_finite"] = float(len(finite))
