@@ -13,13 +13,22 @@ probability beta_r = ``beta0 * beta_decay^(r-1)`` and the student's otherwise, N
 the states so reached (it keeps its own plans as in closed loop: its warm start and the plans it broadcasts are
 its own, whatever was applied), the data set grows and the student is trained on all of it.
 
+Safety fine-tuning (``--safety-steps N``, after the last round): N Adam steps on all the data of the imitation
+loss plus ``--safety-weight`` times a safety term, :func:`predicted_intrusion`: how far the student's input, held
+for ``--safety-horizon`` steps of eq. 30 with every sensed neighbour moving on at its sensed velocity, brings a
+neighbour inside ``--safety-radius``. Close encounters are a few in a thousand samples, so the mean squared error
+alone averages NLDMPF's hard evasive inputs away; this term uses the known dynamics to make those errors cost.
+
 Every episode is a run of a sweep (:mod:`experiments.sweep`: ``--workers N`` on a local Ray, ``--resume``), its
 samples in ``OUT/data/KEY.npz``; the student of each round is ``OUT/students/round_R.npz`` (+ ``.json``), the
-last also ``OUT/student.npz``; ``OUT/distill.json`` records every round (samples, beta, losses, the episodes'
-metrics and collisions, wall times). ``--ship`` also writes the final student into the package
+fine-tuned one ``OUT/students/safety.npz``, the last of them also ``OUT/student.npz``; ``OUT/distill.json``
+records every round (samples, beta, losses, the episodes' metrics and collisions, wall times) and the
+fine-tuning. ``--ship`` also writes the final student into the package
 (``policies/data/distilled_<scenario>``, what :func:`policies.learned.pretrained` loads).
 
-    python -m experiments.distill --scenario obstacles --rounds 6 --short-episodes 36 --workers 2 --ship  # shipped
+The shipped students (``--workers 2`` on two cores), then a smoke run:
+
+    python -m experiments.distill --scenario obstacles --rounds 6 --short-episodes 36 --safety-steps 4000 --ship
     python -m experiments.distill --scenario free_flocking --episodes 24 --workers 2 --ship
     python -m experiments.distill --scenario free_flocking --rounds 2 --episodes 4 --duration 15 --quick-train
 """
@@ -42,6 +51,8 @@ import flockenv
 from experiments.io import output_dir, write_json, write_npz
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
+from flockenv.dynamics import Unicycle, make_dynamics
+from flockenv.observations import NEIGHBOUR_FEATURES
 from policies.student import (
     CRITIC_PREFIXES,
     STUDENT_FORMAT,
@@ -56,6 +67,10 @@ from policies.student import (
 TARGETS = ("action", "plan2")
 """What the student imitates: the expert's applied input u*_{k|k} (``action``) or the mean of the first two inputs
 of its plan (``plan2``: without the period-2 alternation of NLDMPF's torque between neighbours)."""
+SAFETY_LOSSES = ("intrusion", "excess")
+"""The safety term of the final fine-tuning: :func:`predicted_intrusion` of the student's input (``intrusion``:
+every predicted close pass costs, also one the expert's input would not avoid) or :func:`intrusion_excess`
+(``excess``: only where the student's input is predicted less safe than the expert's)."""
 EVAL_SEEDS_BELOW = 10_000
 """Training episodes use seeds from here on, so that compare's ``--seeds`` (0, 1, ...) are unseen starts."""
 
@@ -93,6 +108,18 @@ class DistillConfig:
     learning_rate: float = 1e-3
     validation: float = 0.05
     """Share of each round's samples held out for the validation loss."""
+    safety_steps: int = 0
+    """Adam steps of a final safety fine-tuning of the last round's student on all the data (0: none): the
+    imitation loss plus ``safety_weight`` times a safety term (``safety_loss``), the learning rate cosine-decayed
+    from ``safety_learning_rate``."""
+    safety_loss: str = "intrusion"
+    """The safety term (:data:`SAFETY_LOSSES`)."""
+    safety_weight: float = 100.0
+    safety_radius: float = 2.0
+    """r_s of :func:`predicted_intrusion` [m] (twice ``flockenv.metrics.SAFETY_RADIUS``)."""
+    safety_horizon: int = 5
+    """Steps of eq. 30 that :func:`predicted_intrusion` looks ahead (5 x 0.3 s)."""
+    safety_learning_rate: float = 1e-4
     max_neighbours: int = 6
     max_obstacles: int = 2
     seed: int = 0
@@ -121,6 +148,14 @@ class DistillConfig:
             raise ValueError(f"duration must be positive and finite, got {self.duration}")
         if not 0.0 < self.validation < 0.5 or self.gradient_steps < 1 or self.batch_size < 1:
             raise ValueError("validation must be in (0, 0.5), gradient_steps and batch_size >= 1")
+        if self.safety_loss not in SAFETY_LOSSES:
+            raise ValueError(f"safety_loss must be one of {SAFETY_LOSSES}, got {self.safety_loss!r}")
+        if self.safety_steps < 0 or self.safety_horizon < 1:
+            raise ValueError(f"safety_steps must be >= 0 and safety_horizon >= 1, got {self.safety_steps}, "
+                             f"{self.safety_horizon}")
+        for name in ("safety_weight", "safety_radius", "safety_learning_rate"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
 
     def beta(self, round_: int) -> float:
         """The probability that a robot applies the expert's input in round ``round_`` (1 in round 0)."""
@@ -217,10 +252,53 @@ def load_data(files: list[Path], target: str) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(xs), np.concatenate(ys)
 
 
+def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, radius: float,
+                        horizon: int) -> Any:
+    """How far a robot's input is predicted to bring its neighbours inside ``radius``: for flat observations
+    ``obs`` (B, D) (raw, not normalised) and inputs ``u`` (B, 2) (torch tensors), ``sum_{k=1..H} sum_j mask_j
+    relu(radius - |p_j(k) - q(k)|)^2`` (B,), where q(k) follows ``horizon`` forward-Euler steps of eq. 30 from
+    the robot's own (v, omega) under ``u`` held and saturated to ``model.u_max`` (its gradient passed straight
+    through the saturation), and each sensed neighbour j moves on at its sensed velocity, all in the robot's
+    body frame at k = 0 (the flat observation's, :func:`flockenv.observations.flat_observations`)."""
+    import torch
+
+    high = torch.tensor(model.u_max, dtype=u.dtype)
+    u = u - (u - torch.maximum(torch.minimum(u, high), -high)).detach()
+    v, omega = obs[:, 0], obs[:, 1]
+    nb = obs[:, 2:2 + NEIGHBOUR_FEATURES * max_neighbours].reshape(len(obs), max_neighbours, NEIGHBOUR_FEATURES)
+    p, mask = nb[..., :2], nb[..., 5]
+    nb_velocity = nb[..., 2:4] + torch.stack([v, torch.zeros_like(v)], dim=-1)[:, None]  # own (v, 0) + relative
+    qx, qy, psi = torch.zeros_like(v), torch.zeros_like(v), torch.zeros_like(v)
+    total = torch.zeros_like(v)
+    for k in range(1, horizon + 1):
+        qx, qy = qx + model.dt * torch.cos(psi) * v, qy + model.dt * torch.sin(psi) * v  # eq. 30
+        psi, v, omega = (psi + model.dt * omega, v + model.dt * u[:, 0] / model.mass,
+                         omega + model.dt * u[:, 1] / model.inertia)
+        rel = p + nb_velocity * (k * model.dt) - torch.stack([qx, qy], dim=-1)[:, None]
+        dist = torch.sqrt(torch.sum(rel**2, dim=-1) + 1e-12)
+        total = total + torch.sum(mask * torch.relu(radius - dist) ** 2, dim=-1)
+    return total
+
+
+def intrusion_excess(obs: Any, u: Any, u_expert: Any, model: Unicycle, cfg: DistillConfig) -> Any:
+    """``relu(I(u) - I(u_expert))`` (B,) with I = :func:`predicted_intrusion` (``cfg``'s radius and horizon):
+    zero where the student's input is predicted as safe as the expert's, so that it penalises the unsafe
+    errors only, never a close pass that no input could avoid."""
+    import torch
+
+    def intrusion(inputs: Any) -> Any:
+        return predicted_intrusion(obs, inputs, model, cfg.max_neighbours, cfg.safety_radius, cfg.safety_horizon)
+
+    return torch.relu(intrusion(u) - intrusion(u_expert))
+
+
 def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg: DistillConfig,
-                seed: int) -> dict[str, float]:
+                seed: int, safety_model: Unicycle | None = None) -> dict[str, float]:
     """Adam on the mean squared error between the student's mean action and the labels ``y``, ``gradient_steps``
-    minibatches drawn from ``x``, a share ``validation`` held out; the final training and validation losses."""
+    minibatches drawn from ``x``, a share ``validation`` held out; the final training and validation losses.
+    With ``safety_model`` (the robots' eq. 30), the safety fine-tuning instead: ``safety_steps`` minibatches of
+    the loss plus ``safety_weight`` times the ``safety_loss`` term (:data:`SAFETY_LOSSES`), the learning rate
+    cosine-decayed from ``safety_learning_rate``."""
     import torch
 
     torch.manual_seed(seed)
@@ -228,29 +306,50 @@ def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg:
     order = rng.permutation(len(x))
     n_val = max(1, int(len(x) * cfg.validation))
     val, train = order[:n_val], order[n_val:]
+    raw = torch.from_numpy(np.asarray(x, dtype=np.float32))
     xt = torch.from_numpy(stats.normalize(x))
     yt = torch.from_numpy(np.asarray(y, dtype=np.float32))
-    optimiser = torch.optim.Adam(actor_parameters(policy), lr=cfg.learning_rate)
+    safety = safety_model is not None
+    steps = cfg.safety_steps if safety else cfg.gradient_steps
+    optimiser = torch.optim.Adam(actor_parameters(policy), lr=cfg.safety_learning_rate if safety else cfg.learning_rate)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps) if safety else None
 
     def mean_action(batch: torch.Tensor) -> torch.Tensor:
         return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(batch)))
 
+    def safety_term(rows: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if cfg.safety_loss == "excess":
+            return torch.mean(intrusion_excess(raw[rows], u, yt[rows], safety_model, cfg))
+        return torch.mean(predicted_intrusion(raw[rows], u, safety_model, cfg.max_neighbours, cfg.safety_radius,
+                                              cfg.safety_horizon))
+
     policy.set_training_mode(True)
-    losses = []
-    for step in range(cfg.gradient_steps):
+    losses, excesses = [], []
+    for step in range(steps):
         rows = torch.from_numpy(train[rng.integers(0, len(train), cfg.batch_size)])
-        loss = torch.mean((mean_action(xt[rows]) - yt[rows]) ** 2)
+        u = mean_action(xt[rows])
+        loss = imitation = torch.mean((u - yt[rows]) ** 2)
+        if safety:
+            penalty = safety_term(rows, u)
+            loss = imitation + cfg.safety_weight * penalty
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-        if step >= cfg.gradient_steps - 100:
-            losses.append(loss.item())
+        if schedule is not None:
+            schedule.step()
+        if step >= steps - 100:
+            losses.append(imitation.item())
+            if safety:
+                excesses.append(penalty.item())
     policy.set_training_mode(False)
     with torch.no_grad():
         rows = torch.from_numpy(val)
-        val_loss = float(torch.mean((mean_action(xt[rows]) - yt[rows]) ** 2))
-        label_var = float(torch.mean(torch.var(yt[rows], dim=0)))
-    return {"train_loss": float(np.mean(losses)), "val_loss": val_loss, "label_variance": label_var}
+        u = mean_action(xt[rows])
+        fit = {"train_loss": float(np.mean(losses)), "val_loss": float(torch.mean((u - yt[rows]) ** 2)),
+               "label_variance": float(torch.mean(torch.var(yt[rows], dim=0)))}
+        if safety:
+            fit.update(train_safety=float(np.mean(excesses)), val_safety=float(safety_term(rows, u)))
+    return fit
 
 
 def save_student(path: str | Path, policy: Any, spec: StudentSpec, stats: ObsStats, meta: dict[str, Any]) -> Path:
@@ -283,6 +382,7 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
                            "dynamics": "unicycle"}, "distill": asdict(cfg)}
     for folder in (out / "data" / "students", out / "students"):
         folder.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)  # the student's initial weights: a run is reproducible from its seed
     policy, student_sha, files, record = make_student(spec), None, [], {"config": asdict(cfg), "rounds": []}
     earlier = {}  # the record of the rounds an interrupted run finished (their wall times)
     if resume and (out / "distill.json").exists():
@@ -328,7 +428,38 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
               f"{fit['val_loss']:.4f}, label variance {fit['label_variance']:.4f}), {bad}/{len(episodes)} episodes "
               f"with a collision; {collect_s:.0f} s of episodes, {train_s:.0f} s of training")
         write_json(out / "distill.json", record)
+    if cfg.safety_steps > 0:
+        fit = safety_finetune(policy, stats, files, cfg, sc, spec, meta, out, resume)
+        record["safety"] = fit
+        write_json(out / "distill.json", record)
     return save_student(out / "student.npz", policy, spec, stats, {**meta, "fit": fit})
+
+
+def safety_finetune(policy: Any, stats: ObsStats, files: list[Path], cfg: DistillConfig, sc: Any, spec: StudentSpec,
+                    meta: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
+    """The final safety fine-tuning of ``policy`` (the last round's student, trained in place) on the data of
+    ``files`` (:func:`fit_student` with the robots' eq. 30), kept as ``OUT/students/safety.npz``; a resumed run
+    reuses it if it was fitted on the same data with the same settings. Its fit record."""
+    path = out / "students" / "safety.npz"
+    settings = {name: getattr(cfg, name) for name in ("safety_steps", "safety_loss", "safety_weight",
+                                                      "safety_radius", "safety_horizon", "safety_learning_rate")}
+    source = file_sha256(out / "students" / f"round_{cfg.rounds - 1}.npz")
+    wanted = {"data": [f.stem for f in files], "settings": settings, "source_sha256": source}
+    if resume and path.exists() and path.with_suffix(".json").exists():
+        policy_, _, _, stored = read_student(path)
+        if all(stored["fit"].get(key) == value for key, value in wanted.items()):
+            policy.load_state_dict(policy_.state_dict())
+            return stored["fit"]
+    start = time.perf_counter()
+    x, y = load_data(files, cfg.target)
+    model = make_dynamics("unicycle", sc.dt, sc.mass, sc.inertia, tuple(sc.u_max))
+    fit = fit_student(policy, stats, x, y, cfg, seed=1000 * cfg.seed + cfg.rounds, safety_model=model)
+    fit.update(samples=int(len(x)), wall_s=time.perf_counter() - start, **wanted)
+    save_student(path, policy, spec, stats, {**meta, "name": "dagger-safety", "fit": fit})
+    print(f"safety fine-tuning: loss {fit['train_loss']:.4f} (validation {fit['val_loss']:.4f}), {cfg.safety_loss} "
+          f"{fit['train_safety']:.2e} (validation {fit['val_safety']:.2e}); "
+          f"{fit['wall_s']:.0f} s")
+    return fit
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, DistillConfig]:
@@ -352,6 +483,15 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
     p.add_argument("--gradient-steps", type=int, default=d.gradient_steps)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    p.add_argument("--safety-steps", type=int, default=d.safety_steps,
+                   help="Adam steps of a final safety fine-tuning on all the data (0: none)")
+    p.add_argument("--safety-loss", default=d.safety_loss, choices=SAFETY_LOSSES,
+                   help="the fine-tuning's safety term: every predicted close pass, or only those the expert avoids")
+    p.add_argument("--safety-weight", type=float, default=d.safety_weight,
+                   help="weight of the predicted-intrusion excess in the fine-tuning's loss")
+    p.add_argument("--safety-radius", type=float, default=d.safety_radius)
+    p.add_argument("--safety-learning-rate", type=float, default=d.safety_learning_rate)
+    p.add_argument("--safety-horizon", type=int, default=d.safety_horizon)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--quick-train", action="store_true", help="300 gradient steps per round (smoke runs)")
     p.add_argument("--ship", action="store_true",
@@ -371,7 +511,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
                             obstacle_jitter=args.obstacle_jitter, beta0=args.beta0, target=args.target,
                             net_arch=tuple(args.net_arch),
                             gradient_steps=300 if args.quick_train else args.gradient_steps,
-                            batch_size=args.batch_size, learning_rate=args.learning_rate, seed=args.seed)
+                            batch_size=args.batch_size, learning_rate=args.learning_rate,
+                            safety_steps=args.safety_steps, safety_loss=args.safety_loss,
+                            safety_weight=args.safety_weight, safety_radius=args.safety_radius,
+                            safety_horizon=args.safety_horizon, safety_learning_rate=args.safety_learning_rate,
+                            seed=args.seed)
     except ValueError as err:
         p.error(str(err))
     return args, cfg

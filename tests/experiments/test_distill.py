@@ -7,8 +7,10 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+import flockenv  # noqa: E402
 from experiments import compare, distill, train_rl  # noqa: E402
 from experiments.rollout import run_episode  # noqa: E402
+from flockenv.dynamics import make_dynamics  # noqa: E402
 from policies.learned import RandomPolicy, ZeroPolicy  # noqa: E402
 from policies.student import load_student  # noqa: E402
 
@@ -48,6 +50,46 @@ def test_config_is_checked_before_any_episode(capsys):
     assert all(s["initial_states"] == "random" for s in short[6:]) and len({s["seed"] for s in short}) == 10
     with pytest.raises(ValueError, match="short_episodes"):
         distill.DistillConfig(short_episodes=-1)
+    for bad in ({"safety_steps": -1}, {"safety_horizon": 0}, {"safety_weight": float("nan")}, {"safety_loss": "x"},
+                {"safety_radius": -1.0}):
+        with pytest.raises(ValueError, match="safety"):
+            distill.DistillConfig(**bad)
+
+
+def test_predicted_intrusion_by_hand_and_against_eq30():
+    import torch
+
+    model = make_dynamics("unicycle", 0.3)
+    cfg = distill.DistillConfig()
+    obs = np.zeros((2, 50), dtype=np.float32)
+    obs[:, 0] = 1.0  # v = 1 m/s, omega = 0
+    obs[:, 2:8] = [3.0, 0.0, -1.0, 0.0, (3.0 - 7.0) / 7.0, 1.0]  # a standing neighbour 3 m straight ahead
+    u = torch.tensor([[0.0, 0.0], [-1.0, 0.0]])  # coast, or brake at F_max
+    got = distill.predicted_intrusion(torch.from_numpy(obs), u, model, 6, 2.0, 5)
+    # coasting: |p - q(k)| = 3 - 0.3 k = 2.7, 2.4, 2.1, 1.8, 1.5 -> 0.2^2 + 0.5^2; braking: q(k) = 0.3, 0.51, 0.63,
+    # 0.66, 0.60 (eq. 30: q+ = q + T v, v+ = v + T F / M), never within 2 m
+    np.testing.assert_allclose(got.numpy(), [0.29, 0.0], atol=1e-5)
+    excess = distill.intrusion_excess(torch.from_numpy(obs), u, u.flip(0), model, cfg)
+    np.testing.assert_allclose(excess.numpy(), [0.29, 0.0], atol=1e-5)  # only where the student is less safe
+
+    # Against flockenv.dynamics (eq. 30) in the world frame: robot 0 holds u, robot 1 coasts (omega = 0, u = 0)
+    rng, hits = np.random.default_rng(3), 0
+    for _ in range(5):
+        x0 = np.array([[0.0, 0.0, rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(-0.5, 0.5)],
+                       [rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-2, 2), 0.0]])
+        env = flockenv.parallel_env(scenario="free_flocking", n_agents=2, initial_states=x0)
+        env.reset(seed=0)
+        flat = env.flat_observations()[env.agents[0]][None]
+        ui = rng.uniform(-1.5, 1.5, 2)  # beyond u_max: saturated as the env does
+        x, want = x0.copy(), 0.0
+        for _ in range(4):
+            x = model.step(x, np.stack([np.clip(ui, -1, 1), np.zeros(2)]))
+            want += max(0.0, 4.0 - np.linalg.norm(x[1, :2] - x[0, :2])) ** 2
+        got = distill.predicted_intrusion(torch.from_numpy(flat), torch.tensor(ui[None], dtype=torch.float32), model,
+                                          6, 4.0, 4)
+        np.testing.assert_allclose(got.numpy(), [want], rtol=1e-4, atol=1e-5)
+        hits += want > 0
+    assert hits >= 3  # most of these starts pass within 4 m: the comparison is not of zeros
 
 
 @pytest.mark.slow
@@ -88,6 +130,9 @@ def test_resume_reuses_episodes_and_refits_a_student_whose_data_changed(tmp_path
             "--quick-train", "--no-progress", "--out", str(tmp_path / "d")]
     path = distill.main(tiny)
     first = json.loads((path.parent / "distill.json").read_text())["rounds"][0]
+    twin = distill.main([*tiny[:-1], str(tmp_path / "twin")])  # the same seed, another folder: the same student
+    with np.load(path) as a, np.load(twin) as b:
+        assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
     episode = path.parent / "runs" / "round0_episode1.json"
     stamp = episode.stat().st_mtime_ns
     assert distill.main([*tiny, "--resume"]) == path  # nothing changed: the episodes and the student are reused
@@ -98,3 +143,15 @@ def test_resume_reuses_episodes_and_refits_a_student_whose_data_changed(tmp_path
     assert episode.stat().st_mtime_ns == stamp  # the long episodes are reused ...
     assert more["samples"] == first["samples"] + more["episodes"][2]["samples"]  # ... one more added
     assert more["data"] == ["round0_episode0", "round0_episode1", "round0_episode2"]  # ... and the student refitted
+    safe = [*tiny, "--resume", "--short-episodes", "1", "--short-duration", "1.5", "--safety-steps", "20"]
+    distill.main(safe)  # the safety fine-tuning after the reused round
+    fine = json.loads((path.parent / "distill.json").read_text())["safety"]
+    assert fine["data"] == more["data"] and fine["settings"]["safety_steps"] == 20 and fine["val_safety"] >= 0
+    tuned = path.parent / "students" / "safety.npz"
+    stamp = tuned.stat().st_mtime_ns
+    distill.main(safe)
+    assert tuned.stat().st_mtime_ns == stamp  # the same data and settings: reused
+    assert json.loads((path.parent / "distill.json").read_text())["safety"] == fine
+    distill.main([*safe, "--safety-weight", "10"])
+    refit = json.loads((path.parent / "distill.json").read_text())["safety"]
+    assert refit["settings"]["safety_weight"] == 10 and tuned.stat().st_mtime_ns != stamp  # other settings: refitted
