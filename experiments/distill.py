@@ -13,11 +13,12 @@ probability beta_r = ``beta0 * beta_decay^(r-1)`` and the student's otherwise, N
 the states so reached (it keeps its own plans as in closed loop: its warm start and the plans it broadcasts are
 its own, whatever was applied), the data set grows and the student is trained on all of it.
 
-Safety fine-tuning (``--safety-steps N``, after the last round): N Adam steps on all the data of the imitation
-loss plus ``--safety-weight`` times a safety term, :func:`predicted_intrusion`: how far the student's input, held
-for ``--safety-horizon`` steps of eq. 30 with every sensed neighbour moving on at its sensed velocity, brings a
-neighbour inside ``--safety-radius``. Close encounters are a few in a thousand samples, so the mean squared error
-alone averages NLDMPF's hard evasive inputs away; this term uses the known dynamics to make those errors cost.
+Safety fine-tuning (``--safety-steps N``, after the last round): N Adam steps on all the data (5% held out) of
+the imitation loss plus ``--safety-weight`` times a safety term, :func:`predicted_intrusion`: how far the
+student's input, held for ``--safety-horizon`` steps of eq. 30 with every sensed neighbour moving on at its sensed
+velocity, brings a neighbour inside ``--safety-radius``. Close encounters are a few in a thousand samples, so the
+mean squared error alone averages NLDMPF's hard evasive inputs away; this term uses the known dynamics to make
+those errors cost.
 
 Every episode is a run of a sweep (:mod:`experiments.sweep`: ``--workers N`` on a local Ray, ``--resume``), its
 samples in ``OUT/data/KEY.npz``; the student of each round is ``OUT/students/round_R.npz`` (+ ``.json``), the
@@ -70,7 +71,8 @@ of its plan (``plan2``: without the period-2 alternation of NLDMPF's torque betw
 SAFETY_LOSSES = ("intrusion", "excess")
 """The safety term of the final fine-tuning: :func:`predicted_intrusion` of the student's input (``intrusion``:
 every predicted close pass costs, also one the expert's input would not avoid) or :func:`intrusion_excess`
-(``excess``: only where the student's input is predicted less safe than the expert's)."""
+(``excess``: only where the student's input is predicted less safe than the expert's: its label, which with
+``target="plan2"`` is the mean of its plan's first two inputs)."""
 EVAL_SEEDS_BELOW = 10_000
 """Training episodes use seeds from here on, so that compare's ``--seeds`` (0, 1, ...) are unseen starts."""
 
@@ -109,9 +111,9 @@ class DistillConfig:
     validation: float = 0.05
     """Share of each round's samples held out for the validation loss."""
     safety_steps: int = 0
-    """Adam steps of a final safety fine-tuning of the last round's student on all the data (0: none): the
-    imitation loss plus ``safety_weight`` times a safety term (``safety_loss``), the learning rate cosine-decayed
-    from ``safety_learning_rate``."""
+    """Adam steps of a final safety fine-tuning of the last round's student on all the data (the share
+    ``validation`` held out; 0: none): the imitation loss plus ``safety_weight`` times a safety term
+    (``safety_loss``), the learning rate cosine-decayed from ``safety_learning_rate``."""
     safety_loss: str = "intrusion"
     """The safety term (:data:`SAFETY_LOSSES`)."""
     safety_weight: float = 100.0
@@ -262,7 +264,7 @@ def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, 
     body frame at k = 0 (the flat observation's, :func:`flockenv.observations.flat_observations`)."""
     import torch
 
-    high = torch.tensor(model.u_max, dtype=u.dtype)
+    high = torch.tensor(model.u_max, dtype=u.dtype, device=u.device)
     u = u - (u - torch.maximum(torch.minimum(u, high), -high)).detach()
     v, omega = obs[:, 0], obs[:, 1]
     nb = obs[:, 2:2 + NEIGHBOUR_FEATURES * max_neighbours].reshape(len(obs), max_neighbours, NEIGHBOUR_FEATURES)
@@ -324,7 +326,7 @@ def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg:
                                               cfg.safety_horizon))
 
     policy.set_training_mode(True)
-    losses, excesses = [], []
+    losses, safety_values = [], []
     for step in range(steps):
         rows = torch.from_numpy(train[rng.integers(0, len(train), cfg.batch_size)])
         u = mean_action(xt[rows])
@@ -340,7 +342,7 @@ def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg:
         if step >= steps - 100:
             losses.append(imitation.item())
             if safety:
-                excesses.append(penalty.item())
+                safety_values.append(penalty.item())
     policy.set_training_mode(False)
     with torch.no_grad():
         rows = torch.from_numpy(val)
@@ -348,7 +350,7 @@ def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg:
         fit = {"train_loss": float(np.mean(losses)), "val_loss": float(torch.mean((u - yt[rows]) ** 2)),
                "label_variance": float(torch.mean(torch.var(yt[rows], dim=0)))}
         if safety:
-            fit.update(train_safety=float(np.mean(excesses)), val_safety=float(safety_term(rows, u)))
+            fit.update(train_safety=float(np.mean(safety_values)), val_safety=float(safety_term(rows, u)))
     return fit
 
 
@@ -373,7 +375,7 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
     import torch
 
     torch.set_num_threads(max(1, cfg.torch_threads))
-    sc = flockenv.make_scenario(cfg.scenario)
+    sc = flockenv.make_scenario(cfg.scenario, **cfg.extra_scenario)  # the episodes' robots (dt, u_max, eq. 30)
     spec = StudentSpec(obs_dim=2 + 6 * cfg.max_neighbours + 4 * cfg.max_obstacles + 4,
                        action_high=tuple(float(v) for v in sc.u_max), net_arch=tuple(cfg.net_arch),
                        activation=cfg.activation)
@@ -441,8 +443,9 @@ def safety_finetune(policy: Any, stats: ObsStats, files: list[Path], cfg: Distil
     ``files`` (:func:`fit_student` with the robots' eq. 30), kept as ``OUT/students/safety.npz``; a resumed run
     reuses it if it was fitted on the same data with the same settings. Its fit record."""
     path = out / "students" / "safety.npz"
-    settings = {name: getattr(cfg, name) for name in ("safety_steps", "safety_loss", "safety_weight",
-                                                      "safety_radius", "safety_horizon", "safety_learning_rate")}
+    settings = {name: getattr(cfg, name) for name in ("safety_steps", "safety_loss", "safety_weight", "safety_radius",
+                                                      "safety_horizon", "safety_learning_rate", "target",
+                                                      "batch_size", "validation", "max_neighbours", "seed")}
     source = file_sha256(out / "students" / f"round_{cfg.rounds - 1}.npz")
     wanted = {"data": [f.stem for f in files], "settings": settings, "source_sha256": source}
     if resume and path.exists() and path.with_suffix(".json").exists():
@@ -488,7 +491,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
     p.add_argument("--safety-loss", default=d.safety_loss, choices=SAFETY_LOSSES,
                    help="the fine-tuning's safety term: every predicted close pass, or only those the expert avoids")
     p.add_argument("--safety-weight", type=float, default=d.safety_weight,
-                   help="weight of the predicted-intrusion excess in the fine-tuning's loss")
+                   help="weight of the safety term in the fine-tuning's loss")
     p.add_argument("--safety-radius", type=float, default=d.safety_radius)
     p.add_argument("--safety-learning-rate", type=float, default=d.safety_learning_rate)
     p.add_argument("--safety-horizon", type=int, default=d.safety_horizon)

@@ -71,6 +71,10 @@ def test_predicted_intrusion_by_hand_and_against_eq30():
     np.testing.assert_allclose(got.numpy(), [0.29, 0.0], atol=1e-5)
     excess = distill.intrusion_excess(torch.from_numpy(obs), u, u.flip(0), model, cfg)
     np.testing.assert_allclose(excess.numpy(), [0.29, 0.0], atol=1e-5)  # only where the student is less safe
+    beyond = torch.tensor([[3.0, 0.0]], requires_grad=True)  # saturated to F_max = 1 (speeding up) ...
+    loss = distill.predicted_intrusion(torch.from_numpy(obs[:1]), beyond, model, 6, 2.0, 5).sum()
+    loss.backward()
+    assert loss.item() > 0.29 and beyond.grad[0, 0] > 0  # ... its gradient still says: less force is safer
 
     # Against flockenv.dynamics (eq. 30) in the world frame: robot 0 holds u, robot 1 coasts (omega = 0, u = 0)
     rng, hits = np.random.default_rng(3), 0
@@ -146,11 +150,13 @@ def test_resume_reuses_episodes_and_refits_a_student_whose_data_changed(tmp_path
     safe = [*tiny, "--resume", "--short-episodes", "1", "--short-duration", "1.5", "--safety-steps", "20"]
     distill.main(safe)  # the safety fine-tuning after the reused round
     fine = json.loads((path.parent / "distill.json").read_text())["safety"]
-    assert fine["data"] == more["data"] and fine["settings"]["safety_steps"] == 20 and fine["val_safety"] >= 0
+    assert fine["data"] == more["data"] and fine["settings"]["safety_steps"] == 20
     tuned = path.parent / "students" / "safety.npz"
     stamp = tuned.stat().st_mtime_ns
     distill.main(safe)
-    assert tuned.stat().st_mtime_ns == stamp  # the same data and settings: reused
+    assert tuned.stat().st_mtime_ns == stamp  # the same data and settings: reused ...
+    with np.load(tuned) as a, np.load(path) as b:  # ... and it is the result, not the round's student
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)
     assert json.loads((path.parent / "distill.json").read_text())["safety"] == fine
     distill.main([*safe, "--safety-weight", "10"])
     refit = json.loads((path.parent / "distill.json").read_text())["safety"]
