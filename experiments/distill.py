@@ -53,7 +53,7 @@ from experiments.io import output_dir, write_json, write_npz
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
 from flockenv.dynamics import Unicycle, make_dynamics
-from flockenv.observations import NEIGHBOUR_FEATURES
+from flockenv.observations import NEIGHBOUR_FEATURES, observation_size
 from policies.student import (
     CRITIC_PREFIXES,
     STUDENT_FORMAT,
@@ -376,7 +376,7 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
 
     torch.set_num_threads(max(1, cfg.torch_threads))
     sc = flockenv.make_scenario(cfg.scenario, **cfg.extra_scenario)  # the episodes' robots (dt, u_max, eq. 30)
-    spec = StudentSpec(obs_dim=2 + 6 * cfg.max_neighbours + 4 * cfg.max_obstacles + 4,
+    spec = StudentSpec(obs_dim=observation_size(cfg.max_neighbours, cfg.max_obstacles),
                        action_high=tuple(float(v) for v in sc.u_max), net_arch=tuple(cfg.net_arch),
                        activation=cfg.activation)
     meta = {"name": "distilled", "dt": sc.dt, "scenario": cfg.scenario, "obs_mode": "flat",
