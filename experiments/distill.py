@@ -404,6 +404,7 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
         student_path = out / "students" / f"round_{r}.npz"
         start = time.perf_counter()
         data_keys = [f.stem for f in files]
+        data = None  # this round's samples, if loaded (the safety fine-tuning reuses the last round's)
         reused = resume and student_path.exists() and student_path.with_suffix(".json").exists()
         if reused:
             policy_, _, stats_, stored = read_student(student_path)  # trained before the interruption, if on this data
@@ -411,7 +412,7 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
             if reused:
                 policy, stats, fit = policy_, stats_, stored["fit"]
         if not reused:
-            x, y = load_data(files, cfg.target)
+            data = x, y = load_data(files, cfg.target)
             stats = ObsStats.of(x)
             fit = fit_student(policy, stats, x, y, cfg, seed=1000 * cfg.seed + r)
             fit["samples"], fit["data"] = int(len(x)), data_keys
@@ -431,30 +432,31 @@ def distill(cfg: DistillConfig, out: Path, workers: int = 1, address: str | None
               f"with a collision; {collect_s:.0f} s of episodes, {train_s:.0f} s of training")
         write_json(out / "distill.json", record)
     if cfg.safety_steps > 0:
-        fit = safety_finetune(policy, stats, files, cfg, sc, spec, meta, out, resume)
+        fit = safety_finetune(policy, stats, files, data, student_sha, cfg, sc, spec, meta, out, resume)
         record["safety"] = fit
         write_json(out / "distill.json", record)
     return save_student(out / "student.npz", policy, spec, stats, {**meta, "fit": fit})
 
 
-def safety_finetune(policy: Any, stats: ObsStats, files: list[Path], cfg: DistillConfig, sc: Any, spec: StudentSpec,
-                    meta: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
-    """The final safety fine-tuning of ``policy`` (the last round's student, trained in place) on the data of
-    ``files`` (:func:`fit_student` with the robots' eq. 30), kept as ``OUT/students/safety.npz``; a resumed run
-    reuses it if it was fitted on the same data with the same settings. Its fit record."""
+def safety_finetune(policy: Any, stats: ObsStats, files: list[Path], data: tuple[np.ndarray, np.ndarray] | None,
+                    source_sha256: str, cfg: DistillConfig, sc: Any, spec: StudentSpec, meta: dict[str, Any],
+                    out: Path, resume: bool) -> dict[str, Any]:
+    """The final safety fine-tuning of ``policy`` (the last round's student, file hash ``source_sha256``, trained
+    in place) on the data of ``files`` (``data``: those samples if already loaded, else None) (:func:`fit_student`
+    with the robots' eq. 30), kept as ``OUT/students/safety.npz``; a resumed run reuses it if it was fitted on the
+    same data with the same settings. Its fit record."""
     path = out / "students" / "safety.npz"
     settings = {name: getattr(cfg, name) for name in ("safety_steps", "safety_loss", "safety_weight", "safety_radius",
                                                       "safety_horizon", "safety_learning_rate", "target",
                                                       "batch_size", "validation", "max_neighbours", "seed")}
-    source = file_sha256(out / "students" / f"round_{cfg.rounds - 1}.npz")
-    wanted = {"data": [f.stem for f in files], "settings": settings, "source_sha256": source}
+    wanted = {"data": [f.stem for f in files], "settings": settings, "source_sha256": source_sha256}
     if resume and path.exists() and path.with_suffix(".json").exists():
         policy_, _, _, stored = read_student(path)
         if all(stored["fit"].get(key) == value for key, value in wanted.items()):
             policy.load_state_dict(policy_.state_dict())
             return stored["fit"]
     start = time.perf_counter()
-    x, y = load_data(files, cfg.target)
+    x, y = load_data(files, cfg.target) if data is None else data
     model = make_dynamics("unicycle", sc.dt, sc.mass, sc.inertia, tuple(sc.u_max))
     fit = fit_student(policy, stats, x, y, cfg, seed=1000 * cfg.seed + cfg.rounds, safety_model=model)
     fit.update(samples=int(len(x)), wall_s=time.perf_counter() - start, **wanted)
