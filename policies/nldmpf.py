@@ -30,7 +30,7 @@ from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
 from policies.base import FlockingPolicy, check_startup, neighbours_known
 from policies.network import IdealNetwork, Message, Network
-from policies.sqp import CostWeights, LocalProblems, NLDMPFProblem, SQPSettings
+from policies.sqp import CostWeights, LocalProblems, NLDMPFProblem, SQPSettings, check_qp_solver
 
 SOLVERS = ("exact", "original")
 """NLDMPF's solver modes: this project's exact-Hessian SQP, or the original's quasi-Newton SQP emulated."""
@@ -62,9 +62,15 @@ class NLDMPFConfig:
     startup: str = "algorithm"
     """First control step: "algorithm" (neighbours known at k = 0, Algorithm 1) or "original" (no
     neighbours at k = 0, as the authors' simulation ran; :data:`policies.base.STARTUPS`)."""
+    qp_solver: str = "clarabel"
+    """How each SQP iteration's QPs are solved (:data:`policies.sqp.QP_SOLVERS`): "clarabel" (the QP of
+    :func:`policies.qp.build_cvxpy_qp`, one persistent Clarabel solver per shape, agent by agent) or
+    "batched" (every agent's QP condensed to its inputs and solved exactly in one compiled call, about 5x
+    faster end to end; the exact solver only: ``sqp.hessian="cost"``)."""
 
     def __post_init__(self) -> None:
         check_startup(self.startup)
+        check_qp_solver(self.qp_solver, self.sqp.hessian)
         if int(self.horizon) != self.horizon or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon}")
         if not self.epsilon > 0:
@@ -146,7 +152,8 @@ class NLDMPF(FlockingPolicy):
         self.d = sc.d if cfg.d is None else cfg.d
         self.d_beta = sc.d_beta if cfg.d_beta is None else cfg.d_beta
         self.d_l = sc.d_l if cfg.d_l is None else cfg.d_l
-        self.problem = NLDMPFProblem(self.model, cfg.horizon, cfg.epsilon, self.d, self.d_beta, cfg.weights)
+        self.problem = NLDMPFProblem(self.model, cfg.horizon, cfg.epsilon, self.d, self.d_beta, cfg.weights,
+                                     cfg.qp_solver)
         n = len(self.agents)
         self.plans = np.zeros((n, cfg.horizon, self.model.input_dim))  # U*_{i,k-1} = 0 (Algorithm 1)
         self.network.reset(sc.r_c, np.random.default_rng(self.seed))

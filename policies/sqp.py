@@ -28,8 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flockenv.dynamics import Dynamics, rollout
+from flockenv.dynamics import Dynamics, Unicycle, rollout
 from flockenv.geometry import sigma_map, sigma_map_gradient, sigma_map_hessian, sigma_map_scalar
+from policies.compiled_nlp import evaluate_unicycle, linearise_unicycle
+from policies.condensed_qp import SOLVED as CONDENSED_SOLVED
+from policies.condensed_qp import solve_condensed_qps
 from policies.qp import SOLVED, ClarabelQP, QPData, QPLayout, QPWeights
 
 
@@ -108,6 +111,22 @@ class Iterate:
 
 
 HESSIANS = ("cost", "lagrangian", "bfgs")
+
+QP_SOLVERS = ("clarabel", "batched")
+"""How each SQP iteration's QPs are solved: "clarabel" = one persistent Clarabel solver per problem shape,
+agent by agent (:class:`policies.qp.ClarabelQP`, the QP as written in cvxpy by :func:`policies.qp.build_cvxpy_qp`);
+"batched" = the QPs of all agents condensed to their inputs and solved exactly in one compiled call
+(:func:`policies.condensed_qp.solve_condensed_qps`; cost Hessian only, ``hessian="cost"``)."""
+
+
+def check_qp_solver(qp_solver: str, hessian: str) -> None:
+    """Raise a ValueError naming the problem if ``qp_solver`` is unknown or cannot take ``hessian``'s QPs."""
+    if qp_solver not in QP_SOLVERS:
+        raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {qp_solver!r}")
+    if qp_solver == "batched" and hessian != "cost":
+        raise ValueError(f"qp_solver='batched' solves the QPs with the exact cost Hessian (hessian='cost', "
+                         f"solver='exact'); hessian={hessian!r} (the original solver's BFGS or the Lagrangian "
+                         f"Hessian) needs qp_solver='clarabel'")
 
 
 @dataclass(frozen=True)
@@ -199,7 +218,10 @@ class NLDMPFProblem:
     """Evaluates, linearises and solves the NLPs of Problems 2-4 for batches of agents."""
 
     def __init__(self, model: Dynamics, horizon: int, epsilon: float, d: float, d_beta: float,
-                 weights: CostWeights) -> None:
+                 weights: CostWeights, qp_solver: str = "clarabel") -> None:
+        check_qp_solver(qp_solver, "cost")
+        self.qp_solver = qp_solver
+        """:data:`QP_SOLVERS`: Clarabel agent by agent, or every agent's condensed QP in one compiled call."""
         self.model = model
         self.H = int(horizon)
         if self.H < 1:
@@ -223,6 +245,9 @@ class NLDMPFProblem:
         self.u_max = np.asarray(model.u_max, dtype=float)
         self._pattern_A, self._pattern_B = _jacobian_pattern(model)
         self._qps: dict[tuple[int, int, bool, bool], ClarabelQP] = {}
+        self._compiled = qp_solver == "batched" and isinstance(model, Unicycle)
+        """Linearise and evaluate with the compiled twins of :mod:`policies.compiled_nlp` (batched backend only:
+        the Clarabel backend keeps the NumPy path, bit for bit as before)."""
 
     # ------------------------------------------------------------------ evaluation
 
@@ -330,6 +355,8 @@ class NLDMPFProblem:
         (multipliers of the dynamics, "+", "-" and beta rows) it also returns the convexified
         Lagrangian Hessian blocks of the states and the matching linear term.
         """
+        if self._compiled and duals is None and derivatives == "exact":
+            return self._linearise_compiled(probs, it)
         prev = np.concatenate([probs.x0[:, None], it.X[:, :-1]], axis=1)  # (B, H, n)
         f = self.model.step(prev, it.U)
         if derivatives == "forward":
@@ -376,6 +403,16 @@ class NLDMPFProblem:
             lin["x_linear"] = grad - np.einsum("bhij,bhj->bhi", M, it.X)
         return lin
 
+    def _model_constants(self) -> tuple[float, float, float, float, float, float]:
+        m = self.model
+        return self.eps, self.sigma_d, self.sigma_d_beta, float(m.dt), float(m.mass), float(m.inertia)
+
+    def _linearise_compiled(self, probs: LocalProblems, it: Iterate) -> dict[str, np.ndarray]:
+        """:meth:`linearise` (exact derivatives, no duals) by :func:`policies.compiled_nlp.linearise_unicycle`."""
+        A, B, c, G, e, Gb, eb = linearise_unicycle(probs.x0, it.X, it.U, probs.nb_pred, probs.n_neighbours,
+                                                   probs.beta, probs.n_obstacles, *self._model_constants())
+        return {"A": A, "B": B, "c": c, "G": G, "e": e, "Gb": Gb, "eb": eb, "x_target": self.state_weights(probs)[1]}
+
     def qp_for(self, n_nb: int, n_obs: int, has_ref: bool, hessian: str = "cost") -> ClarabelQP:
         """The persistent QP solver of one problem shape and Hessian kind (:data:`HESSIANS`, cached)."""
         key = (int(n_nb), int(n_obs), bool(has_ref), str(hessian))
@@ -402,9 +439,9 @@ class NLDMPFProblem:
 
     def solve(self, probs: LocalProblems, start: Iterate, settings: SQPSettings) -> SQPResult:
         """Algorithm 1, lines 5-10: up to N_SQP SQP iterations from ``start``."""
+        check_qp_solver(self.qp_solver, settings.hessian)
         B = len(probs.x0)
         it = start.copy()
-        nv, nw = probs.n_neighbours, probs.n_obstacles
         active = np.ones(B, dtype=bool)
         iterations = np.zeros(B, dtype=np.int64)
         converged = np.zeros(B, dtype=bool)
@@ -433,21 +470,17 @@ class NLDMPFProblem:
                 previous = (it, lin)
             step = Iterate(*(np.zeros_like(x) for x in it.arrays()))
             lam = np.zeros(B)
-            for b in np.flatnonzero(active):
-                qp = self.qp_for(nv[b], nw[b], probs.has_ref[b], settings.hessian)
-                data = self.qp_data(lin, b, nv[b], nw[b])
-                if bfgs:  # min 1/2 (z - z_k)' B (z - z_k) + grad J(z_k)' z over the linearised constraints
-                    P = hessians.setdefault(b, np.eye(qp.layout.n_var))
-                    data.hessian = P
-                    data.linear = _flat(grad_f, b, nv[b], nw[b]) - P @ _flat(it, b, nv[b], nw[b])
-                status, z, dual = qp.solve(data)
-                iterations[b] += 1
-                if status not in SOLVED or not np.all(np.isfinite(z)):
-                    qp_failures[b] += 1
-                    failed[b] = True
-                    active[b] = False
-                    continue
-                lam[b] = self._record_qp_solution(b, qp.layout, z, dual, it, step, duals)
+            rows = np.flatnonzero(active)
+            if self.qp_solver == "batched":
+                ok = self._solve_batched_qps(probs, lin, it, rows, step, lam, duals)
+            else:
+                ok = self._solve_clarabel_qps(probs, lin, it, rows, step, lam, duals, settings.hessian,
+                                              (hessians, grad_f) if bfgs else None)
+            iterations[rows] += 1
+            bad = rows[~ok]
+            qp_failures[bad] += 1
+            failed[bad] = True
+            active[bad] = False
             # step size on (U, X): the slacks follow from X (s = max(0, +-Delta)) and an inactive
             # slack is only determined to about sqrt(QP tolerance), a floor of ~1e-6
             norm = np.maximum(np.abs(step.U).max(axis=(1, 2)), np.abs(step.X).max(axis=(1, 2)))
@@ -476,6 +509,53 @@ class NLDMPFProblem:
             mu = np.maximum(mu, 1.1 * lam + 1e-6)
         alpha, current = self._armijo(probs, it, step, active, settings, current, mu, penalties)
         return it.axpy(alpha, step), current, mu, penalties
+
+    def _solve_clarabel_qps(self, probs: LocalProblems, lin: dict[str, np.ndarray], it: Iterate, rows: np.ndarray,
+                            step: Iterate, lam: np.ndarray, duals: dict[str, np.ndarray] | None, hessian: str,
+                            bfgs: tuple[dict[int, np.ndarray], Iterate] | None) -> np.ndarray:
+        """The QPs of agents ``rows``, one persistent Clarabel solver per shape (:meth:`qp_for`), agent by agent;
+        with ``bfgs`` = (the agents' BFGS matrices, grad J at the iterate) the quasi-Newton QPs. Writes as
+        :meth:`_solve_batched_qps` does; returns which of ``rows`` were solved."""
+        nv, nw = probs.n_neighbours, probs.n_obstacles
+        ok = np.zeros(len(rows), dtype=bool)
+        for r, b in enumerate(rows):
+            qp = self.qp_for(nv[b], nw[b], probs.has_ref[b], hessian)
+            data = self.qp_data(lin, b, nv[b], nw[b])
+            if bfgs is not None:  # min 1/2 (z - z_k)' B (z - z_k) + grad J(z_k)' z over the linearised constraints
+                hessians, grad_f = bfgs
+                P = hessians.setdefault(b, np.eye(qp.layout.n_var))
+                data.hessian = P
+                data.linear = _flat(grad_f, b, nv[b], nw[b]) - P @ _flat(it, b, nv[b], nw[b])
+            status, z, dual = qp.solve(data)
+            if status in SOLVED and np.all(np.isfinite(z)):
+                ok[r] = True
+                lam[b] = self._record_qp_solution(b, qp.layout, z, dual, it, step, duals)
+        return ok
+
+    def _solve_batched_qps(self, probs: LocalProblems, lin: dict[str, np.ndarray], it: Iterate, rows: np.ndarray,
+                           step: Iterate, lam: np.ndarray, duals: dict[str, np.ndarray] | None) -> np.ndarray:
+        """The QPs of agents ``rows`` in one compiled call (:func:`policies.condensed_qp.solve_condensed_qps`):
+        steps into ``step``, the largest multiplier into ``lam``, the multipliers into ``duals`` (when kept), as
+        :meth:`_record_qp_solution` does for one Clarabel solution. Returns which of ``rows`` were solved."""
+        W, _ = self.state_weights(probs)
+        w = self.weights
+
+        def take(a: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(a[rows])
+
+        U, X, sm, sp, sb, y_dyn, y_plus, y_minus, y_beta, biggest, status, _ = solve_condensed_qps(
+            take(lin["A"]), take(lin["B"]), take(lin["c"]), take(lin["G"]), take(lin["e"]), take(lin["Gb"]),
+            take(lin["eb"]), take(lin["x_target"]), take(W), take(probs.n_neighbours), take(probs.n_obstacles),
+            take(it.U), self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs), self.u_max)
+        ok = status == CONDENSED_SOLVED
+        done = rows[ok]
+        for name, new in (("U", U), ("X", X), ("s_minus", sm), ("s_plus", sp), ("s_beta", sb)):
+            getattr(step, name)[done] = new[ok] - getattr(it, name)[done]  # padded entries stay 0
+        lam[done] = biggest[ok]
+        if duals is not None:
+            for name, new in (("dyn", y_dyn), ("plus", y_plus), ("minus", y_minus), ("beta", y_beta)):
+                duals[name][done] = new[ok]
+        return ok
 
     def _record_qp_solution(self, b: int, lay: QPLayout, z: np.ndarray, dual: np.ndarray, it: Iterate, step: Iterate,
                             duals: dict[str, np.ndarray] | None) -> float:
@@ -514,6 +594,12 @@ class NLDMPFProblem:
                  ) -> np.ndarray:
         """(3, B): cost J, l1 and max norm of the constraint violation, per agent; with ``penalties``
         a fourth row, the Han-Powell weighted violation (:meth:`weighted_violation`)."""
+        if self._compiled and penalties is None:
+            W, xt = self.state_weights(probs)
+            w = self.weights
+            return evaluate_unicycle(probs.x0, it.U, it.X, it.s_minus, it.s_plus, it.s_beta, probs.nb_pred,
+                                     probs.n_neighbours, probs.beta, probs.n_obstacles, W, xt, self.R,
+                                     float(w.q_rep), float(w.q_attr), float(w.q_obs), *self._model_constants())
         h, g = self.constraint_residuals(probs, it)
         rows = [self.cost(probs, it), *_violation_norms(h, g)]
         if penalties is not None:
