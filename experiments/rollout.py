@@ -75,3 +75,13 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
     stats = policy.stats() if hasattr(policy, "stats") else {}
     return EpisodeRecord(getattr(policy, "name", type(policy).__name__), t, states, actions_log, summary, stats,
                          wall, np.asarray(act_times), total_reward, counts)
+
+
+def add_qp_solver_argument(parser: Any) -> None:
+    """``--qp-solver`` of every script that runs NLDMPF (``NLDMPFConfig.qp_solver``)."""
+    from policies.sqp import QP_SOLVERS
+
+    parser.add_argument("--qp-solver", default="clarabel", choices=QP_SOLVERS,
+                        help="how NLDMPF solves its QPs: clarabel (default; each agent's QP as written in cvxpy, by "
+                             "Clarabel) or batched (every agent's QP condensed and solved in one compiled call, ~5x "
+                             "faster end to end); the original solver's rows always use clarabel")

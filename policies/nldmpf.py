@@ -36,6 +36,13 @@ SOLVERS = ("exact", "original")
 """NLDMPF's solver modes: this project's exact-Hessian SQP, or the original's quasi-Newton SQP emulated."""
 
 
+def qp_solver_for(solver: str, qp_solver: str) -> str:
+    """The QP backend of NLDMPF with ``solver`` when ``qp_solver`` was asked for (a script's ``--qp-solver``):
+    as asked for the exact solver; "clarabel" for the original's, whose dense quasi-Newton QPs only Clarabel takes."""
+    check_qp_solver(qp_solver, "cost")
+    return qp_solver if solver == "exact" else "clarabel"
+
+
 @dataclass(frozen=True)
 class NLDMPFConfig:
     """Settings of the NLDMPF controller; defaults are the paper's (Sec. 4.1-4.2)."""
@@ -166,6 +173,7 @@ class NLDMPF(FlockingPolicy):
         s = dict(self._stats)
         s["mean_sqp_iterations"] = s["sqp_iterations"] / max(s["agent_steps"], 1)
         s["ms_per_agent_step"] = 1e3 * s["wall_time_s"] / max(s["agent_steps"], 1)
+        s["qp_solver"] = self.config.qp_solver
         return s
 
     def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:

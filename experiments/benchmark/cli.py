@@ -11,7 +11,7 @@ from experiments.benchmark import compare, env, nldmpf, student, sweep, vector  
 from experiments.benchmark.common import SECTIONS, machine_info, write_results
 from experiments.benchmark.others import worker_loop
 
-ORDER = ("env", "nldmpf", "student", "vector", "scale", "compare", "sweep")
+ORDER = ("env", "nldmpf", "nldmpf-scale", "student", "vector", "scale", "compare", "sweep")
 """The order of ``all`` (and of ``--help``); sections registered elsewhere follow."""
 
 
@@ -33,6 +33,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--n-sqp", type=int, nargs="+", default=[1, 3, 10], help="N_SQP values (nldmpf)")
     parser.add_argument("--solver", default="both", choices=["exact", "original", "both"],
                         help="NLDMPF solver mode(s) (nldmpf)")
+    parser.add_argument("--qp-solver", nargs="+", default=["clarabel", "batched"], choices=["clarabel", "batched"],
+                        help="NLDMPF QP backends, timed side by side (nldmpf; the original solver: clarabel only)")
+    parser.add_argument("--nldmpf-sizes", type=int, nargs="+", default=[20, 100, 320, 1000],
+                        help="swarm sizes N at the paper's density (nldmpf-scale)")
+    parser.add_argument("--nldmpf-scale-steps", type=int, default=20,
+                        help="control steps timed per size, from a random start (nldmpf-scale)")
     parser.add_argument("--nldmpf-steps", type=int, default=1000,
                         help="control steps of the obstacle run (nldmpf; 1000 = the paper's 300 s)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096],
@@ -56,6 +62,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
+    for name in ("nldmpf_steps", "nldmpf_scale_steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if min(args.nldmpf_sizes) < 1:
+        parser.error(f"--nldmpf-sizes must be >= 1, got {args.nldmpf_sizes}")
     return args
 
 

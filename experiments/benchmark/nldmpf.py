@@ -15,13 +15,17 @@ PAPER_S_PER_AGENT_STEP = {1: 0.057, 3: 0.109, 10: 0.279, 100: 0.527}
 """The original MATLAB implementation's average time per agent and step [s] (reference notes)."""
 
 
+TRANSIENT = slice(3, 103)
+"""Control steps of the transient (robots still far from the lattice, most SQP iterations) timed on their own."""
+
+
 def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "exact",
-                startup: str = "original") -> tuple[dict[str, Any], list]:
+                startup: str = "original", qp_solver: str = "clarabel") -> tuple[dict[str, Any], list]:
     """Run NLDMPF on the paper's obstacle scenario; per-step wall times and (optionally) captured NLPs."""
     import flockenv
     from policies import NLDMPF
 
-    policy = NLDMPF.from_paper("obstacles", n_sqp=n_sqp, solver=solver, startup=startup)
+    policy = NLDMPF.from_paper("obstacles", n_sqp=n_sqp, solver=solver, startup=startup, qp_solver=qp_solver)
     env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps,
                                 **policy.env_kwargs)
     obs, _ = env.reset(seed=0)
@@ -44,9 +48,11 @@ def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "e
     n = env.scenario.n_agents
     stats = policy.stats()
     times = np.asarray(times)
-    row = {"solver": solver, "n_sqp": n_sqp, "steps": steps, "n_agents": n,
+    transient = times[TRANSIENT]
+    row = {"solver": solver, "qp_solver": qp_solver, "n_sqp": n_sqp, "steps": steps, "n_agents": n,
            "ms_per_agent_step": 1e3 * float(np.median(times)) / n,
            "mean_ms_per_agent_step": 1e3 * float(times.mean()) / n,
+           "transient_ms_per_agent_step": 1e3 * float(transient.mean()) / n if len(transient) else float("nan"),
            "ms_per_control_step": 1e3 * float(np.median(times)),
            "mean_sqp_iterations": stats["mean_sqp_iterations"], "qp_failures": stats["qp_failures"],
            "paper_ms_per_agent_step": 1e3 * PAPER_S_PER_AGENT_STEP[n_sqp]}
@@ -122,15 +128,24 @@ def bench_nldmpf(args: argparse.Namespace) -> dict[str, Any]:
 
     for solver in (SOLVERS if args.solver == "both" else [args.solver]):
         for n_sqp in args.n_sqp:
-            capture = 50 if n_sqp == 10 and solver == "exact" else 0
-            row, cap = time_nldmpf(n_sqp, args.nldmpf_steps, capture_every=capture, solver=solver)
-            captured += cap
-            rows.append(row)
-            print(f"  {solver} N_SQP={n_sqp}: {row['ms_per_agent_step']:.2f} ms per agent-step", file=sys.stderr,
-                  flush=True)
-    table = format_table(rows, [("solver", "solver", "s"), ("n_sqp", "N_SQP", "d"),
+            for qp_solver in dict.fromkeys(args.qp_solver if solver == "exact" else ["clarabel"]):
+                capture = 50 if n_sqp == 10 and solver == "exact" and qp_solver == "clarabel" else 0
+                row, cap = time_nldmpf(n_sqp, args.nldmpf_steps, capture_every=capture, solver=solver,
+                                       qp_solver=qp_solver)
+                captured += cap
+                base = next((r for r in rows if r["solver"] == solver and r["n_sqp"] == n_sqp
+                             and r["qp_solver"] == "clarabel"), None)
+                for key in ("mean_ms_per_agent_step", "transient_ms_per_agent_step"):  # side by side, same run
+                    row[f"{key}_vs_clarabel"] = base[key] / row[key] if base is not None else float("nan")
+                rows.append(row)
+                print(f"  {solver} N_SQP={n_sqp} QPs by {qp_solver}: {row['mean_ms_per_agent_step']:.2f} ms per "
+                      f"agent-step", file=sys.stderr, flush=True)
+    table = format_table(rows, [("solver", "solver", "s"), ("qp_solver", "QPs", "s"), ("n_sqp", "N_SQP", "d"),
                                 ("ms_per_agent_step", "ms/agent-step", ".2f"),
                                 ("mean_ms_per_agent_step", "mean", ".2f"),
+                                ("transient_ms_per_agent_step", "steps 3-103", ".2f"),
+                                ("mean_ms_per_agent_step_vs_clarabel", "x clarabel", ".1f"),
+                                ("transient_ms_per_agent_step_vs_clarabel", "x (3-103)", ".1f"),
                                 ("ms_per_control_step", "ms/20-robot step", ".1f"),
                                 ("mean_sqp_iterations", "SQP iters", ".2f"),
                                 ("paper_ms_per_agent_step", "paper ms", ".0f"),
@@ -149,3 +164,61 @@ def bench_nldmpf(args: argparse.Namespace) -> dict[str, Any]:
                             f"per agent-step -> IPOPT/SQP = {ip['ipopt_over_sqp']:.1f}x; first-input gap median "
                             f"{ip['median_first_input_gap']:.1e}, max {ip['max_first_input_gap']:.1e}")
     return result
+
+
+def scaled_swarm_options(n: int, scenario: str = "obstacles") -> dict[str, Any]:
+    """Scenario options of ``n`` robots at the paper's density: the random start's box grown with sqrt(n / N)."""
+    import math
+
+    import flockenv
+
+    base = flockenv.make_scenario(scenario)
+    low, high = np.asarray(base.init_low, float), np.asarray(base.init_high, float)
+    centre, half = (low + high) / 2, (high - low) / 2 * math.sqrt(n / base.n_agents)
+    return {"n_agents": n, "init_low": (centre - half).tolist(), "init_high": (centre + half).tolist()}
+
+
+def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0) -> dict[str, Any]:
+    """Wall time of each NLDMPF control step (all agents' SQPs) for ``n`` robots from a random start."""
+    import flockenv
+    from policies import NLDMPF
+
+    policy = NLDMPF.from_paper("obstacles", qp_solver=qp_solver)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="random", max_steps=steps,
+                                **policy.env_kwargs, **scaled_swarm_options(n))
+    obs, _ = env.reset(seed=seed)
+    policy.reset(env)
+    times = []
+    while env.agents:
+        t0 = time.perf_counter()
+        actions = policy.act(obs)
+        times.append(time.perf_counter() - t0)
+        obs, *_ = env.step(actions)
+    times = 1e3 * np.asarray(times)
+    stats = policy.stats()
+    budget = 1e3 * policy.dt
+    return {"n_agents": n, "qp_solver": qp_solver, "steps": steps, "mean_ms_per_control_step": float(times.mean()),
+            "max_ms_per_control_step": float(times.max()), "real_time_budget_ms": budget,
+            "x_real_time": budget / float(times.mean()), "ms_per_agent_step": float(times.mean()) / n,
+            "mean_sqp_iterations": stats["mean_sqp_iterations"], "qp_failures": stats["qp_failures"]}
+
+
+@section("nldmpf-scale")
+def bench_nldmpf_scale(args: argparse.Namespace) -> dict[str, Any]:
+    """NLDMPF's control step against the 300 ms real-time budget, N robots at the paper's density, per QP backend."""
+    rows = []
+    for n in args.nldmpf_sizes:
+        for qp_solver in dict.fromkeys(args.qp_solver):
+            row = time_nldmpf_swarm(n, args.nldmpf_scale_steps, qp_solver)
+            base = next((r for r in rows if r["n_agents"] == n and r["qp_solver"] == "clarabel"), None)
+            row["vs_clarabel"] = (base["mean_ms_per_control_step"] / row["mean_ms_per_control_step"]
+                                  if base is not None else float("nan"))
+            rows.append(row)
+            print(f"  N={n:5d} QPs by {qp_solver}: {row['mean_ms_per_control_step']:.1f} ms per control step "
+                  f"(max {row['max_ms_per_control_step']:.1f})", file=sys.stderr, flush=True)
+    table = format_table(rows, [("n_agents", "N", "d"), ("qp_solver", "QPs", "s"), ("steps", "steps", "d"),
+                                ("mean_ms_per_control_step", "ms/control step", ".1f"),
+                                ("max_ms_per_control_step", "hardest", ".1f"),
+                                ("x_real_time", "x real time", ".2f"), ("ms_per_agent_step", "ms/agent-step", ".3f"),
+                                ("mean_sqp_iterations", "SQP iters", ".2f"), ("vs_clarabel", "x clarabel", ".1f")])
+    return {"rows": rows, "table": table}

@@ -61,3 +61,21 @@ def test_benchmark_sweep_section_runs_and_agrees(tmp_path):
     result = bench_sweep(args)
     assert [r["workers"] for r in result["rows"]] == [1, 2]
     assert all(r["same_summary"] and r["runs"] == 2 for r in result["rows"])
+
+
+def test_benchmark_nldmpf_sections_time_both_qp_backends(tmp_path):
+    """The nldmpf sections run both QP backends side by side and report each one's ratio to Clarabel."""
+    from experiments.benchmark import nldmpf
+
+    args = benchmark.parse_args(["nldmpf", "--solver", "exact", "--n-sqp", "1", "--nldmpf-steps", "4",
+                                 "--nldmpf-sizes", "6", "--nldmpf-scale-steps", "2", "--out", str(tmp_path)])
+    rows = nldmpf.bench_nldmpf(args)["rows"]
+    assert [r["qp_solver"] for r in rows] == ["clarabel", "batched"]
+    assert np.isnan(rows[0]["mean_ms_per_agent_step_vs_clarabel"]) and rows[1]["mean_ms_per_agent_step_vs_clarabel"] > 0
+    assert all(r["qp_failures"] == 0 for r in rows)
+    scale = nldmpf.bench_nldmpf_scale(args)
+    assert [(r["n_agents"], r["qp_solver"], r["steps"]) for r in scale["rows"]] == [(6, "clarabel", 2),
+                                                                                    (6, "batched", 2)]
+    assert scale["rows"][1]["x_real_time"] > 0 and "x real time" in scale["table"]
+    with pytest.raises(SystemExit):
+        benchmark.parse_args(["nldmpf", "--nldmpf-steps", "-1"])

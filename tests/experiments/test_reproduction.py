@@ -17,8 +17,9 @@ pytestmark = pytest.mark.slow
 PAPER_NLDMPF = compare.PAPER_TABLE_1["nldmpf"]
 
 
-def _row(spec: str, duration: float | None = None) -> dict:
-    [(name, record, _)] = compare.run_policies([spec], "obstacles", "paper", duration, 5.0, 0, False)
+def _row(spec: str, duration: float | None = None, qp_solver: str = "clarabel") -> dict:
+    [(name, record, _)] = compare.run_policies([spec], "obstacles", "paper", duration, 5.0, 0, False,
+                                               qp_solver=qp_solver)
     assert name == spec and record.policy_stats.get("fallbacks", 0) == 0
     return record.summary
 
@@ -53,14 +54,31 @@ def test_table1_nldmpf_exact_solver_row():
     assert s["t_o"] == pytest.approx(PAPER_NLDMPF["t_o"], abs=3.0)
 
 
-@pytest.mark.parametrize("solver", ["exact", "original"])
-def test_fig2_final_irregularity_per_n_sqp(solver):
+def test_table1_nldmpf_batched_qp_row():
+    """The exact SQP with its QPs condensed and solved in one compiled call (``qp_solver="batched"``, ~10 s).
+
+    Measured: 6.545 / 6.016 / 4.955 / 90.6 s. Clarabel solves the same QPs to ~1e-8 (its default tolerances),
+    the batched backend exactly; Clarabel at 1e-11 gives 6.505 / 6.016 / 4.954 / 90.6 s (measured), so the
+    events min(d_a), min(d_o), t_o agree with Clarabel's row within 0.05 m and 5 s (issue 24), while the final
+    lattice's d_a moves by 0.1 m with Clarabel's own tolerance: it is pinned to the tight-Clarabel value.
+    """
+    s = _row("nldmpf", qp_solver="batched")
+    assert s["min_d_a"] == pytest.approx(6.028, abs=0.05)  # the Clarabel row (test above)
+    assert s["min_d_o"] == pytest.approx(4.967, abs=0.05)
+    assert s["t_o"] == pytest.approx(90.6, abs=5.0)
+    assert s["d_a_final"] == pytest.approx(6.505, abs=0.05)  # Clarabel to 1e-11
+    assert s["min_d_o"] == pytest.approx(PAPER_NLDMPF["min_d_o"], abs=0.15)
+
+
+@pytest.mark.parametrize("solver,qp_solver", [("exact", "clarabel"), ("exact", "batched"), ("original", "clarabel")])
+def test_fig2_final_irregularity_per_n_sqp(solver, qp_solver):
     """Fig. 2, free flocking 50 s: J_q,final per N_SQP.
 
     The original solver reproduces the plateaus (0.244 and 0.180 within 0.05 for N_SQP = 1 and 3,
-    below 0.01 for 10 and 100); the exact solver reaches a regular lattice at every N_SQP (< 0.01).
+    below 0.01 for 10 and 100); the exact solver reaches a regular lattice at every N_SQP (< 0.01), with
+    either QP backend.
     """
-    rows = sqp_iterations.run([1, 3, 10, 100], 50.0, progress=False, solvers=(solver,))
+    rows = sqp_iterations.run([1, 3, 10, 100], 50.0, progress=False, solvers=(solver,), qp_solver=qp_solver)
     final = {r["n_sqp"]: r["J_q_final"] for r in rows}
     assert all(r["qp_failures"] == 0 for r in rows)
     if solver == "original":
