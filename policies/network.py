@@ -11,6 +11,11 @@ overriding :meth:`Network.dropped` (loss) and :meth:`Network.delays` (latency):
 
 A network is reset with the scenario's r_c unless it was given its own ``comm_range``.
 All randomness comes from the generator handed to :meth:`Network.reset`.
+
+The network works on arrays: :meth:`Network.deliver` takes the senders' ids and positions of one step and
+returns which (receiver, sender, sent step) messages arrive, with the links in range from a kd-tree
+(no N x N matrix) and the packets in flight as arrays; what a message carries stays with the sender
+(NLDMPF keeps its plans by step). :meth:`Network.exchange` is the same with :class:`Message` objects.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from flockenv.neighbours import neighbour_pairs
 
 
 @dataclass(frozen=True)
@@ -41,22 +48,37 @@ class Network:
         """Range [m] within which a message arrives; None = the scenario's r_c."""
         self._range = comm_range if comm_range is not None else np.inf
         self.rng = np.random.default_rng(0)
-        self._in_flight: list[tuple[int, int, Message]] = []  # (arrival step, receiver, message)
+        self._clear_flight()
         self.sent = self.lost = 0
+
+    def _clear_flight(self) -> None:
+        # packets in flight: arrival step, receiver row, sender id, sent step (arrays of one length)
+        self._arrival, self._receiver, self._sender, self._sent = (np.zeros(0, dtype=np.int64) for _ in range(4))
+        self._messages: dict[tuple[int, int], Message] = {}  # what exchange()'s packets carry, by (sender, step)
 
     def reset(self, comm_range: float, rng: np.random.Generator | None = None) -> None:
         """Start a new episode with the scenario's r_c (unless a range was given)."""
         self._range = self.comm_range if self.comm_range is not None else comm_range
         self.rng = rng if rng is not None else np.random.default_rng(0)
-        self._in_flight = []
+        self._clear_flight()
         self.sent = self.lost = 0
 
     def in_range(self, positions: np.ndarray) -> np.ndarray:
         """Boolean (N, N): receiver i hears sender j (centre distance < range, j != i)."""
-        dist = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
-        hears = dist < self._range
-        np.fill_diagonal(hears, False)
+        receivers, senders = self.links(positions)
+        hears = np.zeros((len(positions), len(positions)), dtype=bool)
+        hears[receivers, senders] = True
         return hears
+
+    def links(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (receiver, sender) rows in range (centre distance < range), sorted by receiver then sender."""
+        positions = np.asarray(positions, dtype=float)
+        if np.isfinite(self._range):
+            return neighbour_pairs(positions, self._range)
+        n = len(positions)  # an unlimited range: everyone hears everyone
+        receivers, senders = np.divmod(np.arange(n * n), n)
+        keep = receivers != senders
+        return receivers[keep], senders[keep]
 
     def dropped(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:
         """Which of these links lose this step's packet (bool per link). Ideal: none."""
@@ -66,32 +88,51 @@ class Network:
         """Delay in steps of each delivered packet. Ideal: 0."""
         return np.zeros(len(receivers), dtype=np.int64)
 
-    def exchange(self, messages: list[Message], positions: np.ndarray, step: int | None = None
-                 ) -> list[dict[int, Message]]:
-        """Inbox of every agent (by row of ``messages``): sender id -> newest message arrived by now.
-
-        ``positions`` (N, 2) are the agents' own positions, row r for ``messages[r]``.
-        """
-        n = len(messages)
-        now = messages[0].step if step is None and n else (step or 0)
-        receivers, senders = np.nonzero(self.in_range(np.asarray(positions, dtype=float)))
+    def deliver(self, sender_ids: np.ndarray, positions: np.ndarray, step: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Send one message from every row (agent ``sender_ids[r]`` at ``positions[r]``) at ``step``; return the
+        messages that arrive by ``step``: receiver rows, sender ids and sent steps, the newest per (receiver,
+        sender), sorted by receiver row then sender id."""
+        sender_ids = np.asarray(sender_ids, dtype=np.int64)
+        receivers, senders = self.links(positions)
         lost = self.dropped(receivers, senders)
         self.sent += len(receivers)
         self.lost += int(lost.sum())
         keep = ~lost
-        arrival = now + self.delays(receivers[keep], senders[keep])
-        for t, r, s in zip(arrival, receivers[keep], senders[keep], strict=True):
-            self._in_flight.append((int(t), int(r), (messages[s].sender, messages[s])))
+        receivers, senders = receivers[keep], senders[keep]
+        arrival = step + self.delays(receivers, senders)
+        arrival = np.concatenate([self._arrival, np.asarray(arrival, dtype=np.int64)])
+        receiver = np.concatenate([self._receiver, receivers])
+        sender = np.concatenate([self._sender, sender_ids[senders]])
+        sent = np.concatenate([self._sent, np.full(len(receivers), step, dtype=np.int64)])
+        now = arrival <= step
+        later = ~now
+        self._arrival, self._receiver, self._sender, self._sent = arrival[later], receiver[later], sender[later], \
+            sent[later]
+        receiver, sender, sent = receiver[now], sender[now], sent[now]
+        order = np.lexsort((-sent, sender, receiver))  # per (receiver, sender) the newest first
+        receiver, sender, sent = receiver[order], sender[order], sent[order]
+        first = np.ones(len(receiver), dtype=bool)
+        first[1:] = (receiver[1:] != receiver[:-1]) | (sender[1:] != sender[:-1])
+        return receiver[first], sender[first], sent[first]
+
+    def exchange(self, messages: list[Message], positions: np.ndarray, step: int | None = None
+                 ) -> list[dict[int, Message]]:
+        """Inbox of every agent (by row of ``messages``): sender id -> newest message arrived by now.
+
+        ``positions`` (N, 2) are the agents' own positions, row r for ``messages[r]``; :meth:`deliver` with
+        the messages kept by (sender, step) until they arrive.
+        """
+        n = len(messages)
+        now = messages[0].step if step is None and n else (step or 0)
+        ids = np.array([m.sender for m in messages], dtype=np.int64)
+        self._messages.update({(m.sender, now): m for m in messages})
+        receivers, senders, sent = self.deliver(ids, positions, now)
         inboxes: list[dict[int, Message]] = [{} for _ in range(n)]
-        pending = []
-        for t, r, (s, msg) in self._in_flight:
-            if t <= now:
-                old = inboxes[r].get(s)
-                if old is None or msg.step > old.step:
-                    inboxes[r][s] = msg
-            else:
-                pending.append((t, r, (s, msg)))
-        self._in_flight = pending
+        for r, s, t in zip(receivers.tolist(), senders.tolist(), sent.tolist(), strict=True):
+            inboxes[r][s] = self._messages[(s, t)]
+        oldest = min(self._sent.min(initial=now), now)  # forget what can no longer arrive
+        self._messages = {key: m for key, m in self._messages.items() if key[1] >= oldest}
         return inboxes
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
 from policies.base import FlockingPolicy, check_startup, neighbours_known
-from policies.network import IdealNetwork, Message, Network
+from policies.network import IdealNetwork, Network
 from policies.sqp import CostWeights, LocalProblems, NLDMPFProblem, SQPSettings, check_qp_solver
 
 SOLVERS = ("exact", "original")
@@ -164,7 +164,8 @@ class NLDMPF(FlockingPolicy):
         n = len(self.agents)
         self.plans = np.zeros((n, cfg.horizon, self.model.input_dim))  # U*_{i,k-1} = 0 (Algorithm 1)
         self.network.reset(sc.r_c, np.random.default_rng(self.seed))
-        self.received: list[dict[int, Message]] = [{} for _ in range(n)]  # newest message per sender
+        self.received = MessageStore(n)  # the newest message of each sender at each agent (its sent step)
+        self._sent_plans: dict[int, np.ndarray] = {}  # U*_{j,k-1} of every agent as broadcast at step k
         self.k = 0
         self._stats = {"steps": 0, "agent_steps": 0, "sqp_iterations": 0, "qp_failures": 0, "fallbacks": 0,
                        "converged": 0, "wall_time_s": 0.0}
@@ -195,9 +196,10 @@ class NLDMPF(FlockingPolicy):
             bad = [agents[i] for i in np.flatnonzero(~np.all(np.isfinite(states), axis=1))]
             raise ValueError(f"non-finite state in the observation of {bad}")
         # Algorithm 1, lines 2-3: send x_{i,k} and U*_{i,k-1}; receive the neighbours'
-        messages = [Message(int(i), self.k, states[r], self.plans[i].copy()) for r, i in enumerate(idx)]
-        inboxes = self.network.exchange(messages, self.model.position(states), self.k)
-        probs = self._local_problems(idx, obs, states, inboxes)
+        self._sent_plans[self.k] = self.plans.copy()
+        receivers, senders, sent = self.network.deliver(idx, self.model.position(states), self.k)
+        self.received.update(idx[receivers], senders, sent)
+        probs = self._local_problems(idx, obs, states)
         # warm start: own previous plan shifted by one step, zero appended
         U_ws = _shift(self.plans[idx])
         start_it = self.problem.warm_start(probs, U_ws, self.config.sqp.slack_start)
@@ -221,41 +223,35 @@ class NLDMPF(FlockingPolicy):
                      for r, a in enumerate(agents)}
         return {a: U[r, 0].copy() for r, a in enumerate(agents)}  # line 11: apply u*_k
 
-    def _local_problems(self, idx: np.ndarray, obs: list[dict], states: np.ndarray,
-                        inboxes: list[dict[int, Message]]) -> LocalProblems:
-        """Each agent's NLP data from its own observation and inbox (eqs. 4-5, 17-18, 21-23)."""
-        H, n = self.config.horizon, self.model.state_dim
+    def _local_problems(self, idx: np.ndarray, obs: list[dict], states: np.ndarray) -> LocalProblems:
+        """Each agent's NLP data from its own observation and the messages received (eqs. 4-5, 17-18, 21-23)."""
+        H, n, m = self.config.horizon, self.model.state_dim, self.model.input_dim
         B = len(idx)
-        if neighbours_known(self.config.startup, self.k):
-            nb_lists = [o["neighbour_ids"][o["neighbour_mask"].astype(bool)] for o in obs]
-        else:  # the original start-up: controllers run before the first messages arrive
-            nb_lists = [o["neighbour_ids"][:0] for o in obs]
-        V = max((len(v) for v in nb_lists), default=0)
-        beta_lists = [o["beta_points"][o["beta_mask"].astype(bool)] for o in obs]
-        W = max((len(b) for b in beta_lists), default=0)
-        nb_mask = np.zeros((B, V), dtype=bool)
+        nb_ids, nb_mask, sensed = _compact([o["neighbour_ids"] for o in obs], [o["neighbour_mask"] for o in obs],
+                                           [o["neighbour_states"] for o in obs])
+        if not neighbours_known(self.config.startup, self.k):  # the original start-up: controllers run before
+            nb_ids, nb_mask, sensed = nb_ids[:, :0], nb_mask[:, :0], sensed[:, :0]  # the first messages arrive
+        V = nb_ids.shape[1]
+        _, beta_mask, beta = _compact([o["beta_points"][:, 0] for o in obs], [o["beta_mask"] for o in obs],
+                                      [o["beta_points"] for o in obs])
+        beta = np.where(beta_mask[..., None], beta, 0.0)
+        rows, cols = np.nonzero(nb_mask)
+        senders = nb_ids[rows, cols].astype(np.int64)
+        sent = self.received.lookup(idx[rows], senders)  # -1: nothing received from this neighbour
+        age = np.where(sent >= 0, self.k - sent, self.config.max_plan_age + 1)
         nb_x0 = np.zeros((B, V, n))
-        nb_plan = np.zeros((B, V, H, self.model.input_dim))  # already shifted (eq. 4)
-        beta = np.zeros((B, W, 2))
-        beta_mask = np.zeros((B, W), dtype=bool)
-        max_age = self.config.max_plan_age
-        for r in range(B):
-            received = self.received[int(idx[r])]
-            received.update(inboxes[r])  # inbox r belongs to the agent of row r
-            sensed = obs[r]["neighbour_states"][obs[r]["neighbour_mask"].astype(bool)]
-            for c, j in enumerate(nb_lists[r]):
-                msg = received.get(int(j))
-                nb_mask[r, c] = True
-                age = self.k - msg.step if msg is not None else max_age + 1
-                if age == 0:  # this step's message: x_{j,k} and U*_{j,k-1} (Algorithm 1, line 3)
-                    nb_x0[r, c] = msg.state
-                    nb_plan[r, c] = _shift(msg.payload)
-                else:  # lost or late: the sensed state, the last plan shifted by its age (or none)
-                    nb_x0[r, c] = sensed[c]
-                    if age <= max_age:
-                        nb_plan[r, c] = _shift(msg.payload, 1 + age)
-            beta[r, :len(beta_lists[r])] = beta_lists[r]
-            beta_mask[r, :len(beta_lists[r])] = True
+        nb_plan = np.zeros((B, V, H, m))  # already shifted (eq. 4)
+        now = age == 0  # this step's message: x_{j,k} and U*_{j,k-1} (Algorithm 1, line 3)
+        row_of = np.full(len(self.agents), -1, dtype=np.int64)
+        row_of[idx] = np.arange(B)
+        nb_x0[rows, cols] = np.where(now[:, None], states[row_of[senders]], sensed[rows, cols])
+        # lost or late: the sensed state and the last plan shifted by its age, or none beyond max_plan_age
+        for s in np.unique(sent[(age <= self.config.max_plan_age) & (sent >= 0)]):
+            pick = sent == s
+            nb_plan[rows[pick], cols[pick]] = _shift(self._sent_plans[int(s)][senders[pick]], 1 + self.k - int(s))
+        oldest = self.k - self.config.max_plan_age
+        self._sent_plans = {s: p for s, p in self._sent_plans.items() if s >= oldest}
+        self.received.forget_before(oldest)
         # eq. 5: simulate the shifted plans from the neighbours' states
         nb_pred = rollout(self.model, nb_x0, nb_plan) if V else np.zeros((B, 0, H, n))
         has_ref = np.array([bool(o["target_mask"][0]) for o in obs])
@@ -273,6 +269,55 @@ class NLDMPF(FlockingPolicy):
         beta -= origin[:, None, :]
         x_ref[:, :2] = np.where(has_ref[:, None], x_ref[:, :2] - origin, 0.0)
         return LocalProblems(x0, nb_pred, nb_mask, beta, beta_mask, x_ref, has_ref)
+
+
+def _compact(ids: list[np.ndarray], masks: list[np.ndarray], values: list[np.ndarray]
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row the valid entries first, in their order, cut to the largest count: (ids, mask, values)."""
+    ids, masks, values = np.stack(ids), np.stack(masks).astype(bool), np.stack(values)
+    width = int(masks.sum(axis=1).max(initial=0))
+    order = np.argsort(~masks, axis=1, kind="stable")[:, :width]
+    take = np.take_along_axis
+    return (take(ids, order, axis=1), take(masks, order, axis=1),
+            take(values, order.reshape(order.shape + (1,) * (values.ndim - 2)), axis=1))
+
+
+class MessageStore:
+    """The newest message of each sender that each agent received: its sent step, per (receiver, sender) id."""
+
+    def __init__(self, n_agents: int) -> None:
+        self.n = int(n_agents)
+        self._keys = np.zeros(0, dtype=np.int64)  # receiver * n + sender, sorted
+        self._sent = np.zeros(0, dtype=np.int64)
+
+    def update(self, receivers: np.ndarray, senders: np.ndarray, sent: np.ndarray) -> None:
+        """What arrived this step replaces what a receiver held of that sender (one message per pair)."""
+        keys = np.concatenate([self._keys, receivers * self.n + senders])
+        steps = np.concatenate([self._sent, sent])
+        order = np.argsort(keys, kind="stable")  # the arrivals after the held message of the same pair
+        keys, steps = keys[order], steps[order]
+        last = np.ones(len(keys), dtype=bool)
+        last[:-1] = keys[1:] != keys[:-1]
+        self._keys, self._sent = keys[last], steps[last]
+
+    def lookup(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:
+        """The sent step of the message held for each (receiver, sender); -1 where none is."""
+        keys = receivers * self.n + senders
+        at = np.minimum(np.searchsorted(self._keys, keys), max(len(self._keys) - 1, 0))
+        found = (self._keys[at] == keys) if len(self._keys) else np.zeros(len(keys), dtype=bool)
+        return np.where(found, self._sent[at] if len(self._keys) else -1, -1)
+
+    def forget_before(self, step: int) -> None:
+        """Drop messages sent before ``step``: no older plan is used (``max_plan_age``), and none is held instead."""
+        keep = self._sent >= step
+        self._keys, self._sent = self._keys[keep], self._sent[keep]
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def ages(self, now: int) -> np.ndarray:
+        """The age in steps of every message held."""
+        return now - self._sent
 
 
 def _shift(U: np.ndarray, steps: int = 1) -> np.ndarray:

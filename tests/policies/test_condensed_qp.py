@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 import flockenv
-from flockenv.dynamics import Unicycle
+from flockenv.dynamics import Unicycle, rollout
 from policies import NLDMPF, NLDMPFConfig
-from policies.condensed_qp import SOLVED, STATUS, solve_condensed_qps
+from policies.condensed_qp import MAX_NEWTON, SOLVED, STATUS, solve_condensed_qps
 from policies.qp import ClarabelQP, QPLayout, build_cvxpy_qp, default_settings, set_cvxpy_parameters
-from policies.sqp import CostWeights, Iterate, LocalProblems, NLDMPFProblem
+from policies.sqp import CostWeights, Iterate, LocalProblems, NLDMPFProblem, SQPSettings
 from tests.policies.test_nldmpf import H, make_instance, random_iterate
 
 SHAPES = [(3, 2, True), (0, 0, False), (4, 0, False), (0, 1, True), (6, 3, True), (6, 3, False)]
@@ -28,17 +28,24 @@ OUTPUTS = ("U", "X", "s_minus", "s_plus", "s_beta", "y_dyn", "y_plus", "y_minus"
 # ---------------------------------------------------------------- helpers
 
 
-def condensed(problem: NLDMPFProblem, probs: LocalProblems, lin: dict, U_start: np.ndarray, **override) -> dict:
-    """solve_condensed_qps on a batch's linearisation, its outputs by name; ``override`` replaces inputs."""
+def condensed(problem: NLDMPFProblem, probs: LocalProblems, lin: dict, U_start: np.ndarray,
+              max_newton: int | None = None, **override) -> dict:
+    """solve_condensed_qps on a batch's linearisation, its outputs by name; ``override`` replaces inputs.
+
+    The inputs are passed as fresh, writable C arrays, as :meth:`NLDMPFProblem._solve_batched_qps` passes
+    them (another signature would compile again). With ``max_newton`` the kernel's Python body runs instead
+    (its per-agent solver is the compiled one, with the same signature), for the same reason."""
     W, _ = problem.state_weights(probs)
     w = problem.weights
     args = {"A": lin["A"], "Bu": lin["B"], "c": lin["c"], "G": lin["G"], "e": lin["e"], "Gb": lin["Gb"],
             "eb": lin["eb"], "x_target": lin["x_target"], "w_state": W, "n_nb": probs.n_neighbours,
             "n_obs": probs.n_obstacles, "U_start": U_start}
     args.update(override)
-    args = {k: np.ascontiguousarray(v) for k, v in args.items()}
-    out = solve_condensed_qps(*args.values(), problem.R, float(w.q_rep), float(w.q_attr), float(w.q_obs),
-                              problem.u_max)
+    args = {k: np.array(v, order="C") for k, v in args.items()}
+    kernel = solve_condensed_qps if max_newton is None else solve_condensed_qps.py_func
+    extra = () if max_newton is None else (int(max_newton),)
+    out = kernel(*args.values(), problem.R, float(w.q_rep), float(w.q_attr), float(w.q_obs), problem.u_max,
+                 *extra)
     return dict(zip(OUTPUTS, out, strict=True))
 
 
@@ -57,11 +64,12 @@ def tight_clarabel(problem: NLDMPFProblem, lin: dict, b: int, nv: int, nw: int, 
     assert status == "Solved"
     lay = qp.layout
     U, X, sm, sp, sb = lay.split(z)
-    ne, hv, hw = lay.n_eq, H * nv, H * nw
+    h = lay.H
+    ne, hv, hw = lay.n_eq, h * nv, h * nw
     return {"U": U, "X": X, "s_minus": sm, "s_plus": sp, "s_beta": sb,
-            "y_dyn": dual[:ne].reshape(H, -1), "y_plus": dual[ne:ne + hv].reshape(H, nv),
-            "y_minus": dual[ne + hv:ne + 2 * hv].reshape(H, nv),
-            "y_beta": dual[ne + 2 * hv:ne + 2 * hv + hw].reshape(H, nw),
+            "y_dyn": dual[:ne].reshape(h, -1), "y_plus": dual[ne:ne + hv].reshape(h, nv),
+            "y_minus": dual[ne + hv:ne + 2 * hv].reshape(h, nv),
+            "y_beta": dual[ne + 2 * hv:ne + 2 * hv + hw].reshape(h, nw),
             "biggest": float(np.max(np.abs(dual[:ne + 2 * hv + hw]), initial=0.0))}
 
 
@@ -89,6 +97,33 @@ def assert_minimal_slacks(ours: dict, lin: dict, nv: int, nw: int, b: int = 0) -
     assert max_diff(ours["s_minus"], np.maximum(-delta, 0.0)) < 1e-12
     assert max_diff(ours["s_plus"], np.maximum(delta, 0.0)) < 1e-12
     assert max_diff(ours["s_beta"], np.maximum(-delta_b, 0.0)) < 1e-12
+
+
+def kkt_violation(problem: NLDMPFProblem, lin: dict, b: int, nv: int, nw: int, ref: bool, ours: dict) -> float:
+    """How far (z, y) of the kernel is from a KKT point of the QP in z as :class:`ClarabelQP` builds it (its own
+    matrices, not the condensation): stationarity P z + q + A'y = 0 with the box multipliers of the right sign
+    (the rest of the U-gradient), primal feasibility, y >= 0 and complementarity on the inequality rows;
+    relative to the size of the data and the multipliers."""
+    qp = problem.qp_for(nv, nw, ref)
+    a, q, rhs = qp.matrices(problem.qp_data(lin, b, nv, nw))
+    A = qp.sparse_A(a).toarray()
+    P = qp.P.toarray()  # diagonal
+    lay = qp.layout
+    n_nl, nu = lay.n_eq + lay.n_nonlinear_ineq, lay.n_u
+    z = np.concatenate([ours[k].ravel() for k in PRIMAL])
+    y = np.concatenate([ours[k].ravel() for k in ("y_dyn", "y_plus", "y_minus", "y_beta")])
+    grad = P @ z + q + A[:n_nl].T @ y  # = box multipliers' share on U, 0 on X and the slacks
+    u, u_max = z[:nu], np.tile(problem.u_max, lay.H)
+    hi, lo = u >= u_max, u <= -u_max
+    stationarity = max(np.abs(grad[nu:]).max(), np.abs(grad[:nu][~hi & ~lo]).max(initial=0.0),
+                       np.max(grad[:nu][hi], initial=0.0), np.max(-grad[:nu][lo], initial=0.0))
+    slack = rhs - A @ z  # in the cones: 0 on the dynamics rows, >= 0 on the others
+    ineq = slack[lay.n_eq:n_nl]
+    y_ineq = y[lay.n_eq:]
+    violation = max(np.abs(slack[:lay.n_eq]).max(), np.max(-slack[lay.n_eq:], initial=0.0),
+                    np.max(-y_ineq, initial=0.0), np.max(np.abs(ineq * y_ineq), initial=0.0))
+    scale = max(1.0, np.abs(q).max(), np.abs(rhs).max(), np.abs(y).max(initial=0.0))
+    return max(stationarity, violation) / scale
 
 
 def max_diff(a, b) -> float:
@@ -168,6 +203,7 @@ def test_condensed_qp_matches_clarabel_and_cvxpy(nv, nw, ref):
                 assert max_diff(ours[name][big], theirs[big]) < 1e-7, name
         # the slacks of the condensed solution are exactly their minimal values at X (the condensation)
         assert_minimal_slacks(ours, lin, nv, nw)
+        assert kkt_violation(problem, lin, 0, nv, nw, ref, ours) < 1e-12  # exact to rounding (measured ~1e-14)
         assert np.all(np.abs(ours["U"]) <= 1.0)
 
 
@@ -208,11 +244,11 @@ def test_large_slacks_far_inside_the_desired_distances():
 
 @pytest.mark.parametrize("sign_v,sign_w", [(1, 1), (-1, 1), (1, -1)])
 def test_every_input_bound_active(sign_v, sign_w):
-    """A far speed and turn-rate reference with a heavy weight: all H m = 10 inputs on their bounds."""
+    """A speed and turn-rate reference out of reach (10 m/s, 10 rad/s): all H m = 10 inputs on their bounds."""
     nv, nw = 3, 2
     model, base, probs = make_instance(seed=3, n_nb=nv, n_obs=nw)
     problem = NLDMPFProblem(model, H, 10.0, 7.0, 6.0, CostWeights(q_attr=0.1, ref_weight=(0.1, 0.1, 0.0, 0.5, 0.5)))
-    probs.x_ref[0, 3:] = 10.0 * sign_v, 10.0 * sign_w  # 10 m/s, 10 rad/s: out of reach in H steps
+    probs.x_ref[0, 3:] = 10.0 * sign_v, 10.0 * sign_w
     it = random_iterate(problem, probs, np.random.default_rng(4))
     lin = problem.linearise(probs, it)
     expected = np.broadcast_to(np.array([sign_v, sign_w], dtype=float), (H, 2))
@@ -245,6 +281,74 @@ def test_warm_start_does_not_change_the_solution(nv, nw, ref):
         assert out["status"][0] == SOLVED
         # another active-set path to the same exact KKT point: equal up to rounding in the solves
         assert_matches(agent(out, 0, nv, nw), reference, PRIMAL + DUAL, 1e-9)
+
+
+def random_qp(rng: np.random.Generator):
+    """A QP far from the paper's: random horizon, model, weights over decades (Q_alpha^+ > Q_alpha^- too),
+    neighbours and obstacles from 1 cm to 30 m, an iterate off the dynamics and a warm start partly outside
+    the box."""
+    def log_uniform(lo, hi, size=None):
+        return np.exp(rng.uniform(np.log(lo), np.log(hi), size))
+
+    horizon = int(rng.choice([1, 2, 5, 10]))
+    nv, nw, ref = int(rng.integers(0, 9)), int(rng.integers(0, 5)), bool(rng.integers(2))
+    model = Unicycle(dt=rng.uniform(0.05, 1.0), mass=log_uniform(0.1, 10), inertia=log_uniform(0.01, 10),
+                     u_max=tuple(log_uniform(0.1, 10, 2)))
+    weights = CostWeights(input_weight=tuple(log_uniform(1e-3, 1e2, 2)), q_rep=log_uniform(1e-2, 1e2),
+                          q_attr=log_uniform(1e-2, 1e2), q_obs=log_uniform(1e-2, 1e2),
+                          align_weight=(0.0, 0.0, 0.0, *log_uniform(1e-4, 1, 2)),
+                          ref_weight=tuple(log_uniform(1e-4, 10, 5)))
+    problem = NLDMPFProblem(model, horizon, log_uniform(0.5, 30), 7.0, 6.0, weights)
+    x0 = np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi), rng.uniform(-5, 5), rng.uniform(-3, 3)])
+
+    def around(count):
+        angle, radius = rng.uniform(0, 2 * np.pi, count), log_uniform(0.01, 30, count)
+        return np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])
+
+    nb0 = np.column_stack([around(nv), rng.uniform(-np.pi, np.pi, nv), rng.uniform(-2, 2, (nv, 2))])
+    nb_pred = rollout(model, nb0, rng.uniform(-1, 1, (nv, horizon, 2)))
+    x_ref = np.zeros(5)
+    x_ref[:2] = rng.normal(scale=10, size=2)
+    probs = LocalProblems(x0[None], nb_pred[None], np.ones((1, nv), bool), around(nw)[None], np.ones((1, nw), bool),
+                          x_ref[None], np.array([ref]))
+    it = problem.warm_start(probs, rng.uniform(-1.5, 1.5, (1, horizon, 2)) * problem.u_max)
+    it.X = it.X + rng.normal(scale=0.5, size=it.X.shape)
+    U_start = rng.uniform(-2, 2, (1, horizon, 2)) * problem.u_max
+    return problem, probs, problem.linearise(probs, it), U_start, (nv, nw, ref)
+
+
+def test_random_qps_far_from_the_paper_are_solved_exactly():
+    """300 random QPs (about 1 s): every one solved, at a KKT point of the uncondensed QP to rounding."""
+    rng = np.random.default_rng(50)
+    most_newton = 0
+    for trial in range(300):
+        problem, probs, lin, U_start, (nv, nw, ref) = random_qp(rng)
+        out = condensed(problem, probs, lin, U_start)
+        assert out["status"][0] == SOLVED, trial
+        most_newton = max(most_newton, out["newton"][0])
+        ours = agent(out, 0, nv, nw)
+        assert_minimal_slacks(ours, lin, nv, nw)
+        # relative to the data and multipliers: measured < 1e-9 over 3000 such QPs, 2e-16 in the median
+        # (H = 10 with input weights 1e-3 and state weights 10 condenses to ill-conditioned Hessians)
+        assert kkt_violation(problem, lin, 0, nv, nw, ref, ours) < 1e-7, trial
+        if trial % 10 == 0:  # and, on some, the same solution as Clarabel: it is the less accurate one on the
+            # ill-conditioned QPs (measured up to 9e-6 of u_max over 300 of them, 2e-11 in the median)
+            clar = tight_clarabel(problem, lin, 0, nv, nw, ref)
+            assert max_diff(ours["U"], clar["U"]) < 1e-4 * max(1.0, problem.u_max.max()), trial
+    assert most_newton <= 15  # measured 12 at most over 3000 (1.8 on average), from starts outside the box
+
+
+def test_newton_iteration_limit_reports_max_iterations():
+    _, problem, probs, it, lin = instance(0, 3, 2, True)
+    full = condensed(problem, probs, lin, it.U)
+    assert full["status"][0] == SOLVED and full["newton"][0] >= 2
+    body = condensed(problem, probs, lin, it.U, max_newton=MAX_NEWTON)  # the Python body, the default limit
+    for k in OUTPUTS:
+        assert np.array_equal(body[k], full[k]), k
+    limited = condensed(problem, probs, lin, it.U, max_newton=full["newton"][0] - 1)
+    assert limited["status"][0] == 1 and STATUS[1] == "MaxIterations"
+    assert limited["newton"][0] == full["newton"][0] - 1 and limited["biggest"][0] == 0.0
+    assert np.all(np.abs(limited["U"]) <= 1.0)
 
 
 # ---------------------------------------------------------------- 4 and 8: the paper's runs
@@ -427,6 +531,27 @@ def test_non_finite_data_fails_only_that_agent(where):
     assert np.all(out["status"][others] == SOLVED)
     for k in PRIMAL + DUAL:
         assert np.array_equal(out[k][others], clean[k][others]), k
+
+
+@pytest.mark.parametrize("merit", ["l1", "powell"])
+def test_sqp_with_batched_qps_follows_the_sqp_with_tight_clarabel(merit, monkeypatch):
+    """The whole SQP (multipliers in the l1 penalty or the Han-Powell weights) on a padded batch: the same
+    iterates with either backend, once Clarabel solves its QPs to 1e-11."""
+    from policies import qp as qp_module
+
+    monkeypatch.setattr(qp_module, "default_settings", tight_settings)
+    problem, _, _, U_start, _, singles = padded_batch()
+    settings = SQPSettings(n_sqp=6, tol=None, merit=merit)
+    results = {}
+    for qp_solver in ("clarabel", "batched"):
+        solver = NLDMPFProblem(problem.model, H, 10.0, 7.0, 6.0, problem.weights, qp_solver=qp_solver)
+        probs = stack_problems([s[2] for s in singles])
+        results[qp_solver] = solver.solve(probs, solver.warm_start(probs, U_start), settings)
+    ref, ours = results["clarabel"], results["batched"]
+    assert not ours.failed.any() and not ref.failed.any()
+    assert np.array_equal(ours.iterations, ref.iterations)
+    for name in ("U", "X", "s_minus", "s_plus", "s_beta"):  # measured 3e-10 (U, X), 1e-8 (the flat s+)
+        assert max_diff(getattr(ours.iterate, name), getattr(ref.iterate, name)) < 1e-7, name
 
 
 # ---------------------------------------------------------------- 7: compiled linearise / evaluate

@@ -98,10 +98,9 @@ def test_stale_plans_are_shifted_by_their_age():
     obs, _ = env.reset(seed=0)
     policy.reset(env)
     obs, *_ = env.step(policy.act(obs))  # nothing arrives at step 0
-    assert all(not box for box in policy.received)
+    assert len(policy.received) == 0
     policy.act(obs)  # step 1: the step-0 messages arrive, one step old
-    ages = {policy.k - 1 - m.step for box in policy.received for m in box.values()}
-    assert ages == {1}
+    assert len(policy.received) > 0 and set(policy.received.ages(policy.k - 1).tolist()) == {1}
 
 
 def test_olfati_saber_over_a_network_loses_neighbour_states():
