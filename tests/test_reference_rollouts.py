@@ -13,6 +13,13 @@ import numpy as np
 import pytest
 
 import flockenv
+from policies.network import (
+    BernoulliLossNetwork,
+    BurstyLossNetwork,
+    DelayedNetwork,
+    IdealNetwork,
+    LossyDelayedNetwork,
+)
 from policies.nldmpf import NLDMPF
 from policies.olfati_saber import OlfatiSaber
 
@@ -69,3 +76,32 @@ def test_env_rollout_matches_the_stored_reference(case, env_rollouts):
             np.testing.assert_allclose(now, stored, rtol=tol, atol=tol, err_msg=key)
         else:
             np.testing.assert_array_equal(now, stored, err_msg=key)
+
+
+NETWORK_REFERENCE = np.load(Path(__file__).parent / "data" / "reference_network_rollouts.npz")
+NETWORKS = {  # recorded at commit febc6b6, before the network and NLDMPF's messages became arrays
+    "ideal": lambda: IdealNetwork(), "bern": lambda: BernoulliLossNetwork(0.3),
+    "bursty": lambda: BurstyLossNetwork(0.2, 0.3, 0.05, 0.9), "delay2": lambda: DelayedNetwork(2),
+    "rdelay": lambda: DelayedNetwork(0, 3), "lossdelay": lambda: LossyDelayedNetwork(0.3, 1),
+    "range5": lambda: BernoulliLossNetwork(0.1, comm_range=5.0),
+}
+
+
+@pytest.mark.parametrize("qp_solver,steps", [("batched", 60), ("clarabel", 8)])
+@pytest.mark.parametrize("network", sorted(NETWORKS))
+def test_nldmpf_over_every_network_matches_the_stored_reference(network, qp_solver, steps):
+    """NLDMPF's inputs at every step under loss, delay and an own range, on the paper's obstacle run, as recorded
+    before issue 24 (bit for bit on this machine; 1e-8 for another libm)."""
+    policy = NLDMPF.from_paper("obstacles", network=NETWORKS[network](), seed=3, qp_solver=qp_solver)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps,
+                                **policy.env_kwargs)
+    obs, _ = env.reset(seed=0)
+    policy.reset(env)
+    actions = []
+    while env.agents:
+        act = policy.act(obs)
+        actions.append(np.stack(list(act.values())))
+        obs, *_ = env.step(act)
+    key = f"{qp_solver}/{network}/original"
+    np.testing.assert_allclose(np.array(actions), NETWORK_REFERENCE[key], rtol=1e-8, atol=1e-8)
+    assert [policy.network.sent, policy.network.lost] == NETWORK_REFERENCE[f"{key}/lost"].tolist()
