@@ -37,7 +37,7 @@ import numpy as np
 
 import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json, write_npz
-from experiments.rollout import EpisodeRecord, add_qp_solver_argument, run_episode
+from experiments.rollout import EpisodeRecord, add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 
 TABLE_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "collisions", "obstacle_entries",
@@ -78,25 +78,25 @@ def split_spec(spec: str) -> tuple[str | None, str]:
     return None, spec
 
 
-def make_policy(spec: str, scenario: str, qp_solver: str = "clarabel"):
+def make_policy(spec: str, scenario: str, nldmpf: dict[str, Any] | None = None):
     """A policy from its name (``nldmpf``, ``nldmpf-original``, ``olfati-saber``, ``distilled``: the shipped student
     of the scenario) or a saved model's path (an SB3 ``.zip`` or a student ``.npz``), each also as ``NAME=SPEC``
-    (:func:`split_spec`) to name its rows. ``qp_solver`` is the exact NLDMPF's QP backend
-    (:func:`policies.nldmpf.qp_solver_for`)."""
+    (:func:`split_spec`) to name its rows. ``nldmpf``: the exact NLDMPF's backend options (``qp_solver``,
+    ``workers``: :func:`policies.nldmpf.backend_for`)."""
     name, spec = split_spec(spec)
-    policy = _make_policy(spec, scenario, qp_solver)
+    policy = _make_policy(spec, scenario, nldmpf)
     if name is not None:
         policy.name = name
     return policy
 
 
-def _make_policy(spec: str, scenario: str, qp_solver: str):
+def _make_policy(spec: str, scenario: str, nldmpf: dict[str, Any] | None):
     if spec in NLDMPF_BY_SOLVER.values():
         from policies import NLDMPF
-        from policies.nldmpf import qp_solver_for
+        from policies.nldmpf import backend_for
 
         solver = next(mode for mode, name in NLDMPF_BY_SOLVER.items() if name == spec)
-        policy = NLDMPF.from_paper(scenario, solver=solver, qp_solver=qp_solver_for(solver, qp_solver))
+        policy = NLDMPF.from_paper(scenario, solver=solver, **backend_for(solver, nldmpf))
         policy.name = spec
         return policy
     if spec in ("olfati-saber", "olfati_saber", "os"):
@@ -156,10 +156,10 @@ def table_row(name: str, record: EpisodeRecord) -> dict[str, Any]:
 
 def run_policies(specs: list[str], scenario: str, initial_states: str, duration: float | None,
                  transient_skip: float, seed: int, progress: bool, min_separation: float | None = None,
-                 qp_solver: str = "clarabel") -> list[tuple[str, EpisodeRecord, Any]]:
+                 nldmpf: dict[str, Any] | None = None) -> list[tuple[str, EpisodeRecord, Any]]:
     runs = []
     for spec in specs:
-        policy = make_policy(spec, scenario, qp_solver)
+        policy = make_policy(spec, scenario, nldmpf)
         env = make_env(policy, scenario, initial_states, duration, transient_skip, min_separation)
         record = run_episode(env, policy, seed=seed, progress=progress, desc=policy.name)
         names = [r[0] for r in runs]
@@ -286,11 +286,11 @@ def perturbed_initial_states(scenario: str, sigma: float, seed: int) -> np.ndarr
 
 def monte_carlo_run(spec: str, scenario: str, seed: int, duration: float | None, transient_skip: float,
                     perturb_m: float | None, min_separation: float | None = None,
-                    qp_solver: str = "clarabel") -> dict[str, Any]:
+                    nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
     """One run of the Monte Carlo study: the policy ``spec`` from the random initial states of ``seed`` (at least
     ``min_separation`` apart, if given; or, with ``perturb_m``, the paper's perturbed by
-    :func:`perturbed_initial_states`); its Table 1 row. ``qp_solver``: NLDMPF's QP backend."""
-    policy = make_policy(spec, scenario, qp_solver)
+    :func:`perturbed_initial_states`); its Table 1 row. ``nldmpf``: NLDMPF's backend options."""
+    policy = make_policy(spec, scenario, nldmpf)
     start = "random" if perturb_m is None else perturbed_initial_states(scenario, perturb_m, seed)
     env = make_env(policy, scenario, start, duration, transient_skip, min_separation)
     record = run_episode(env, policy, seed=seed, progress=False)
@@ -303,7 +303,7 @@ def monte_carlo_run(spec: str, scenario: str, seed: int, duration: float | None,
 def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float | None, transient_skip: float,
                 out: Path, progress: bool, perturb: float | None = None, workers: int = 1,
                 address: str | None = None, resume: bool = False,
-                min_separation: float | None = None, qp_solver: str = "clarabel") -> list[dict[str, Any]]:
+                min_separation: float | None = None, nldmpf: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Every policy on ``n_seeds`` random initial states, as a sweep (:mod:`experiments.sweep`: ``workers``
     processes of a local Ray or a cluster at ``address``; each run kept in ``out/seeds/`` as it ends;
     ``resume`` continues an interrupted sweep whose settings were the same).
@@ -320,8 +320,8 @@ def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float |
         for seed in range(n_seeds):
             settings = {"spec": spec, "scenario": scenario, "seed": seed, "duration": duration,
                         "transient_skip": transient_skip, "perturb_m": perturb, "min_separation": min_separation}
-            if qp_solver != "clarabel":  # (absent from sweeps written before the batched backend: they resume)
-                settings["qp_solver"] = qp_solver
+            if nldmpf:  # (absent by default, as in sweeps written before the backends: those still resume)
+                settings["nldmpf"] = dict(nldmpf)
             runs.append(Run(f"{_file_safe(name)}_seed{seed}", settings))
     folder = out / ("perturbed" if perturb is not None else "seeds")
     results = run_sweep(monte_carlo_run, runs, folder, workers=workers, address=address, resume=resume,
@@ -354,7 +354,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--solver", default="both", choices=[*NLDMPF_BY_SOLVER, "both"],
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
                              "quasi-Newton SQP emulated (row nldmpf-original) or both (default)")
-    add_qp_solver_argument(parser)
+    add_nldmpf_arguments(parser)
     parser.add_argument("--scenario", default="obstacles", choices=sorted(flockenv.SCENARIOS))
     parser.add_argument("--initial-states", default="paper", choices=["paper", "random"])
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial states")
@@ -374,6 +374,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     check_sweep_arguments(parser, args)
+    check_nldmpf_arguments(parser, args)
     for spec in args.policies:
         try:
             check_spec(spec)
@@ -408,7 +409,7 @@ def run_study(args: argparse.Namespace, specs: list[str], duration: float | None
     n_runs = args.seeds if args.seeds > 0 else args.perturb_seeds
     rows = monte_carlo(specs, args.scenario, n_runs, duration, args.transient_skip, out, progress, args.perturb,
                        workers=args.workers, address=args.address, resume=args.resume,
-                       min_separation=args.min_separation, qp_solver=args.qp_solver)
+                       min_separation=args.min_separation, nldmpf=nldmpf_options(args))
     stem = "montecarlo" if args.perturb is None else "perturbed"
     write_json(out / f"{stem}.json", rows)
     write_csv(out / f"{stem}.csv", rows)
@@ -458,7 +459,7 @@ def main(argv: list[str] | None = None) -> Path:
         print(f"\nresults written to {out.resolve()}")
         return out
     runs = run_policies(specs, args.scenario, args.initial_states, duration, args.transient_skip,
-                        args.seed, progress, args.min_separation, args.qp_solver)
+                        args.seed, progress, args.min_separation, nldmpf_options(args))
     rows = write_comparison(args, runs, out, progress)
     with_paper = args.scenario == "obstacles" and args.initial_states == "paper" and duration is None
     print(f"\nTable 1 ({args.scenario}, initial states: {args.initial_states}, min_d_a skips the first "

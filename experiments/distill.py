@@ -50,12 +50,12 @@ import numpy as np
 
 import flockenv
 from experiments.io import output_dir, write_json, write_npz
-from experiments.rollout import add_qp_solver_argument
+from experiments.rollout import add_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
 from flockenv.dynamics import Unicycle, make_dynamics
 from flockenv.observations import NEIGHBOUR_FEATURES, observation_size
-from policies.sqp import check_qp_solver
+from policies.nldmpf import backend_for
 from policies.student import (
     CRITIC_PREFIXES,
     STUDENT_FORMAT,
@@ -130,12 +130,13 @@ class DistillConfig:
     torch_threads: int = 2
     extra_scenario: dict[str, Any] = field(default_factory=dict)
     """Further scenario fields of every episode (e.g. a shorter ``dt`` is not allowed: NLDMPF runs at 0.3 s)."""
-    qp_solver: str = "clarabel"
-    """The expert NLDMPF's QP backend (``NLDMPFConfig.qp_solver``; "batched" labels the episodes ~5x faster)."""
+    nldmpf: dict[str, Any] = field(default_factory=dict)
+    """The expert NLDMPF's backend options (``qp_solver``, ``workers``: :func:`policies.nldmpf.backend_for`;
+    ``{"qp_solver": "batched"}`` labels the episodes 6-10x faster)."""
 
     def __post_init__(self) -> None:
         flockenv.make_scenario(self.scenario)
-        check_qp_solver(self.qp_solver, "cost")
+        backend_for("exact", self.nldmpf)
         low, high = self.agents
         if self.short_episodes < 0 or not (math.isfinite(self.short_duration) and self.short_duration > 0):
             raise ValueError(f"short_episodes must be >= 0 and short_duration positive and finite, got "
@@ -194,8 +195,8 @@ class DistillConfig:
                 options["duration"] = self.duration
             episodes.append({"scenario": self.scenario, "initial_states": "paper" if paper else "random",
                              "seed": EVAL_SEEDS_BELOW + 1000 * round_ + e, "scenario_options": options})
-            if self.qp_solver != "clarabel":  # (runs of earlier distillations, without the key, still resume)
-                episodes[-1]["qp_solver"] = self.qp_solver
+            if self.nldmpf:  # (absent by default: runs of earlier distillations, without the key, still resume)
+                episodes[-1]["nldmpf"] = dict(self.nldmpf)
         return episodes
 
 
@@ -204,7 +205,7 @@ class DistillConfig:
 
 def expert_episode(scenario: str, initial_states: str, seed: int, scenario_options: dict[str, Any], beta: float,
                    student_sha256: str | None, max_neighbours: int, max_obstacles: int, data_dir: str,
-                   key: str, qp_solver: str = "clarabel") -> dict[str, Any]:
+                   key: str, nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
     """One episode of a round: NLDMPF labels every robot-step; each robot applies the label with probability
     ``beta``, the student's input (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs``
     (S, D) float32 flat observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input
@@ -213,7 +214,7 @@ def expert_episode(scenario: str, initial_states: str, seed: int, scenario_optio
     from policies.student import load_student
 
     start = time.perf_counter()
-    expert = NLDMPF.from_paper(scenario, qp_solver=qp_solver)
+    expert = NLDMPF.from_paper(scenario, **backend_for("exact", nldmpf))
     env = flockenv.parallel_env(scenario=scenario, obs_mode="local", initial_states=initial_states, dt=expert.dt,
                                 **expert.env_kwargs, **scenario_options)
     student = None
@@ -505,7 +506,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
     p.add_argument("--safety-learning-rate", type=float, default=d.safety_learning_rate)
     p.add_argument("--safety-horizon", type=int, default=d.safety_horizon)
     p.add_argument("--seed", type=int, default=d.seed)
-    add_qp_solver_argument(p)
+    add_nldmpf_arguments(p)
     p.add_argument("--quick-train", action="store_true", help="300 gradient steps per round (smoke runs)")
     p.add_argument("--ship", action="store_true",
                    help="also write the student into the package (policies/data/distilled_<scenario>)")
@@ -528,7 +529,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
                             safety_steps=args.safety_steps, safety_loss=args.safety_loss,
                             safety_weight=args.safety_weight, safety_radius=args.safety_radius,
                             safety_horizon=args.safety_horizon, safety_learning_rate=args.safety_learning_rate,
-                            seed=args.seed, qp_solver=args.qp_solver)
+                            seed=args.seed, nldmpf=nldmpf_options(args))
     except ValueError as err:
         p.error(str(err))
     return args, cfg

@@ -22,7 +22,7 @@ import numpy as np
 
 import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
-from experiments.rollout import add_qp_solver_argument, run_episode
+from experiments.rollout import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
 from policies.network import BernoulliLossNetwork, IdealNetwork, LossyDelayedNetwork, Network
@@ -36,22 +36,23 @@ def make_network(p: float, delay: int) -> Network:
     return LossyDelayedNetwork(p, delay)
 
 
-def make_policy(name: str, network: Network, seed: int, qp_solver: str = "clarabel"):
+def make_policy(name: str, network: Network, seed: int, nldmpf: dict[str, Any] | None = None):
     if name == "nldmpf":
         from policies import NLDMPF
+        from policies.nldmpf import backend_for
 
-        return NLDMPF.from_paper("obstacles", network=network, seed=seed, qp_solver=qp_solver)
+        return NLDMPF.from_paper("obstacles", network=network, seed=seed, **backend_for("exact", nldmpf))
     from policies.olfati_saber import OlfatiSaber
 
     return OlfatiSaber.from_paper(network=network, seed=seed)
 
 
 def run_case(name: str, p: float, delay: int, duration: float | None, safety_radius: float, seed: int,
-             progress: bool = False, qp_solver: str = "clarabel") -> dict[str, Any]:
-    """One case of the grid: the policy ``name`` under loss ``p`` and ``delay`` steps (NLDMPF's QPs by
-    ``qp_solver``); its row of the table."""
+             progress: bool = False, nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One case of the grid: the policy ``name`` under loss ``p`` and ``delay`` steps (NLDMPF with the backend
+    options ``nldmpf``); its row of the table."""
     network = make_network(p, delay)
-    policy = make_policy(name, network, seed, qp_solver)
+    policy = make_policy(name, network, seed, nldmpf)
     options = {"duration": duration} if duration is not None else {}
     env = flockenv.parallel_env(scenario="obstacles", obs_mode=policy.obs_mode, initial_states="paper",
                                 dt=policy.dt, **policy.env_kwargs, **options)
@@ -108,13 +109,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--safety-radius", type=float, default=1.0,
                         help="centre distance [m] below which two robots count as colliding")
     parser.add_argument("--seed", type=int, default=0, help="seed of the packet losses")
-    add_qp_solver_argument(parser)
+    add_nldmpf_arguments(parser)
     parser.add_argument("--quick", action="store_true", help="20 s runs of p in {0, 0.3} x delay in {0, 1}")
     parser.add_argument("--out", default="results/robustness")
     add_sweep_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     check_sweep_arguments(parser, args)
+    check_nldmpf_arguments(parser, args)
     if args.quick and (args.loss is not None or args.delay is not None):
         parser.error("--quick sets its own --loss and --delay grid; give either --quick or the grid")
     if args.quick:
@@ -138,7 +140,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
     out = output_dir(args.out, args.force, args.resume)
-    extra = {"qp_solver": args.qp_solver} if args.qp_solver != "clarabel" else {}  # older sweeps still resume
+    options = nldmpf_options(args)
+    extra = {"nldmpf": options} if options else {}  # absent by default: sweeps written before it still resume
     runs = [Run(f"{name}_p{p:g}_delay{delay}", {"name": name, "p": p, "delay": delay, "duration": args.duration,
                                                 "safety_radius": args.safety_radius, "seed": args.seed, **extra})
             for name in args.policies for delay in args.delay for p in args.loss]

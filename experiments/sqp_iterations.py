@@ -25,10 +25,10 @@ import numpy as np
 
 import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
-from experiments.rollout import add_qp_solver_argument, run_episode
+from experiments.rollout import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies import NLDMPF
-from policies.nldmpf import SOLVERS, qp_solver_for
+from policies.nldmpf import SOLVERS, backend_for
 
 PAPER_JQ_FINAL = {1: 0.24, 3: 0.18, 10: 0.0, 100: 0.0}
 """J_q,final of Sec. 4.1 (N_SQP = 10 and 100 'converge to zero')."""
@@ -50,11 +50,11 @@ OWN_TOL = "own"
 def run(n_sqp_values: list[int], duration: float, tol: float | None | str = OWN_TOL, progress: bool = True,
         solvers: tuple[str, ...] = ("exact",), startup: str = "original", folder: str | Path | None = None,
         workers: int = 1, address: str | None = None, resume: bool = False,
-        qp_solver: str = "clarabel") -> list[dict[str, Any]]:
+        nldmpf: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """One free-flocking run per (solver, N_SQP), a sweep kept in ``folder`` (default: a temporary one);
-    ``tol`` None runs all N_SQP iterations; ``qp_solver`` the exact solver's QP backend. Rows with the series
-    ``t`` and ``J_q`` (lists)."""
-    extra = {"qp_solver": qp_solver} if qp_solver != "clarabel" else {}  # sweeps written before it still resume
+    ``tol`` None runs all N_SQP iterations; ``nldmpf`` the exact solver's backend options (``qp_solver``,
+    ``workers``). Rows with the series ``t`` and ``J_q`` (lists)."""
+    extra = {"nldmpf": dict(nldmpf)} if nldmpf else {}  # absent by default: sweeps written before it still resume
     runs = [Run(f"{solver}_nsqp{n_sqp}", {"solver": solver, "n_sqp": n_sqp, "duration": duration, "tol": tol,
                                           "startup": startup, **extra})
             for solver in solvers for n_sqp in n_sqp_values]
@@ -64,11 +64,11 @@ def run(n_sqp_values: list[int], duration: float, tol: float | None | str = OWN_
 
 
 def run_one(solver: str, n_sqp: int, duration: float, tol: float | None | str, startup: str,
-            qp_solver: str = "clarabel") -> dict[str, Any]:
+            nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
     """The free-flocking run of NLDMPF with ``solver`` and ``n_sqp`` SQP iterations: J_q over time and its
     values at 5, 10 and 15 s and at the end."""
     policy = NLDMPF.from_paper("free_flocking", n_sqp=n_sqp, solver=solver, startup=startup,
-                               qp_solver=qp_solver_for(solver, qp_solver))
+                               **backend_for(solver, nldmpf))
     env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", initial_states="paper",
                                 duration=duration, **policy.env_kwargs)
     if tol != OWN_TOL:
@@ -143,12 +143,13 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--tol", type=float, default=None,
                         help="SQP early-stop tolerance (default: the solvers' own, 1e-4); "
                              "<= 0 runs all N_SQP iterations")
-    add_qp_solver_argument(parser)
+    add_nldmpf_arguments(parser)
     parser.add_argument("--out", default="results/sqp_iterations")
     add_sweep_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     check_sweep_arguments(parser, args)
+    check_nldmpf_arguments(parser, args)
     if len(set(args.n_sqp)) != len(args.n_sqp):
         parser.error(f"--n-sqp values must be distinct, got {args.n_sqp}")
     if not (np.isfinite(args.duration) and args.duration > 0):
@@ -159,14 +160,14 @@ def main(argv: list[str] | None = None) -> Path:
     solvers = SOLVERS if args.solver == "both" else (args.solver,)
     tol = OWN_TOL if args.tol is None else (args.tol if args.tol > 0 else None)
     rows = run(args.n_sqp, args.duration, tol, not args.no_progress, solvers, args.startup, folder=out / "runs",
-               workers=args.workers, address=args.address, resume=args.resume, qp_solver=args.qp_solver)
+               workers=args.workers, address=args.address, resume=args.resume, nldmpf=nldmpf_options(args))
     t = rows[0]["t"]
     columns = {f"J_q_{r['solver']}_nsqp_{r['n_sqp']}": r["J_q"] for r in rows}
     write_csv(out / "jq_series.csv", [{"t": float(tk), **{name: json_float(jq[k]) for name, jq in columns.items()}}
                                       for k, tk in enumerate(t)])
     summary = [{k: v for k, v in r.items() if k not in SERIES} for r in rows]
     write_json(out / "summary.json", {"runs": summary, "duration_s": args.duration, "tol": tol,
-                                      "startup": args.startup, "qp_solver": args.qp_solver})
+                                      "startup": args.startup, "nldmpf": nldmpf_options(args)})
     plot(rows, out / "fig2_sqp_iterations.png")
     print(f"\n{'solver':>9} {'N_SQP':>6} {'J_q(5s)':>9} {'J_q(10s)':>9} {'J_q(15s)':>9} {'J_q,final':>10} {'paper':>7}"
           f" {'iters':>6} {'ms/agent-step':>14}")

@@ -41,6 +41,7 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True)
+_jit_threads = numba.njit(cache=True, nogil=True, parallel=True)  # the same loops over agents, on several threads
 
 SOLVED = 0
 """Status of a QP solved to its exact KKT point."""
@@ -405,6 +406,33 @@ def _primal_and_duals(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, nv, nw, q_re
 
 
 @_jit
+def _allocate(B, H, n, m, V, W):
+    """The outputs of :func:`solve_condensed_qps` for B agents, zero (the padding stays zero)."""
+    return (np.zeros((B, H, m)), np.zeros((B, H, n)), np.zeros((B, H, V)), np.zeros((B, H, V)), np.zeros((B, H, W)),
+            np.zeros((B, H, n)), np.zeros((B, H, V)), np.zeros((B, H, V)), np.zeros((B, H, W)), np.zeros(B),
+            np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64))
+
+
+@_jit
+def _solve_agent(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr, q_obs, u_max,
+                 max_newton, U, X, s_minus, s_plus, s_beta, y_dyn, y_plus, y_minus, y_beta, biggest, status, newton):
+    """Agent b's QP, its outputs written into row b (rows are independent: agents may run on any thread)."""
+    nv, nw = n_nb[b], n_obs[b]
+    if not (np.all(np.isfinite(A[b])) and np.all(np.isfinite(Bu[b])) and np.all(np.isfinite(c[b]))
+            and np.all(np.isfinite(G[b, :, :nv])) and np.all(np.isfinite(e[b, :, :nv]))
+            and np.all(np.isfinite(Gb[b, :, :nw])) and np.all(np.isfinite(eb[b, :, :nw]))
+            and np.all(np.isfinite(x_target[b])) and np.all(np.isfinite(w_state[b]))
+            and np.all(np.isfinite(U_start[b]))):
+        status[b] = 3
+        return
+    status[b], newton[b] = _solve_one(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, nv, nw, U_start, R, q_rep,
+                                      q_attr, q_obs, u_max, max_newton, U)
+    if status[b] == SOLVED:
+        biggest[b] = _primal_and_duals(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, nv, nw, q_rep, q_attr, q_obs,
+                                       U, X, s_minus, s_plus, s_beta, y_dyn, y_plus, y_minus, y_beta)
+
+
+@_jit
 def solve_condensed_qps(A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr, q_obs,
                         u_max, max_newton=MAX_NEWTON):
     """The QPs of a batch of agents (rows b), each condensed to its inputs and solved exactly.
@@ -416,30 +444,20 @@ def solve_condensed_qps(A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, 
     like their inputs, zero where padded), the largest multiplier magnitude per agent, the status
     (:data:`STATUS`) and the Newton iterations.
     """
-    B, H, n = c.shape
-    m, V, W = Bu.shape[3], G.shape[2], Gb.shape[2]
-    U = np.zeros((B, H, m))
-    X = np.zeros((B, H, n))
-    s_minus, s_plus = np.zeros((B, H, V)), np.zeros((B, H, V))
-    s_beta = np.zeros((B, H, W))
-    y_dyn = np.zeros((B, H, n))
-    y_plus, y_minus = np.zeros((B, H, V)), np.zeros((B, H, V))
-    y_beta = np.zeros((B, H, W))
-    biggest = np.zeros(B)
-    status = np.zeros(B, dtype=np.int64)
-    newton = np.zeros(B, dtype=np.int64)
-    for b in range(B):
-        nv, nw = n_nb[b], n_obs[b]
-        if not (np.all(np.isfinite(A[b])) and np.all(np.isfinite(Bu[b])) and np.all(np.isfinite(c[b]))
-                and np.all(np.isfinite(G[b, :, :nv])) and np.all(np.isfinite(e[b, :, :nv]))
-                and np.all(np.isfinite(Gb[b, :, :nw])) and np.all(np.isfinite(eb[b, :, :nw]))
-                and np.all(np.isfinite(x_target[b])) and np.all(np.isfinite(w_state[b]))
-                and np.all(np.isfinite(U_start[b]))):
-            status[b] = 3
-            continue
-        status[b], newton[b] = _solve_one(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, nv, nw, U_start, R, q_rep,
-                                          q_attr, q_obs, u_max, max_newton, U)
-        if status[b] == SOLVED:
-            biggest[b] = _primal_and_duals(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, nv, nw, q_rep, q_attr, q_obs,
-                                           U, X, s_minus, s_plus, s_beta, y_dyn, y_plus, y_minus, y_beta)
-    return U, X, s_minus, s_plus, s_beta, y_dyn, y_plus, y_minus, y_beta, biggest, status, newton
+    out = _allocate(c.shape[0], c.shape[1], c.shape[2], Bu.shape[3], G.shape[2], Gb.shape[2])
+    for b in range(c.shape[0]):
+        _solve_agent(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr, q_obs,
+                     u_max, max_newton, *out)
+    return out
+
+
+@_jit_threads
+def solve_condensed_qps_threaded(A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr,
+                                 q_obs, u_max, max_newton=MAX_NEWTON):
+    """:func:`solve_condensed_qps` with the agents spread over numba's threads (``numba.set_num_threads``): the
+    same arithmetic per agent, so the same bits."""
+    out = _allocate(c.shape[0], c.shape[1], c.shape[2], Bu.shape[3], G.shape[2], Gb.shape[2])
+    for b in numba.prange(c.shape[0]):
+        _solve_agent(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr, q_obs,
+                     u_max, max_newton, *out)
+    return out

@@ -30,17 +30,27 @@ from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
 from policies.base import FlockingPolicy, check_startup, neighbours_known
 from policies.network import IdealNetwork, Network
-from policies.sqp import CostWeights, LocalProblems, NLDMPFProblem, SQPSettings, check_qp_solver
+from policies.sqp import CostWeights, LocalProblems, NLDMPFProblem, SQPSettings, check_qp_solver, check_workers
 
 SOLVERS = ("exact", "original")
 """NLDMPF's solver modes: this project's exact-Hessian SQP, or the original's quasi-Newton SQP emulated."""
 
 
-def qp_solver_for(solver: str, qp_solver: str) -> str:
-    """The QP backend of NLDMPF with ``solver`` when ``qp_solver`` was asked for (a script's ``--qp-solver``):
-    as asked for the exact solver; "clarabel" for the original's, whose dense quasi-Newton QPs only Clarabel takes."""
-    check_qp_solver(qp_solver, "cost")
-    return qp_solver if solver == "exact" else "clarabel"
+BACKEND_OPTIONS = ("qp_solver", "workers")
+"""The fields of :class:`NLDMPFConfig` that choose how its SQP is computed, not what it computes (the scripts'
+``--qp-solver`` and ``--nldmpf-workers``)."""
+
+
+def backend_for(solver: str, options: dict[str, Any] | None) -> dict[str, Any]:
+    """The backend options (:data:`BACKEND_OPTIONS`) of NLDMPF with ``solver``: as given for the exact solver, none
+    (Clarabel, one thread) for the original's, whose dense quasi-Newton QPs only Clarabel takes. Checked here."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(BACKEND_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown NLDMPF backend option(s) {unknown}; choose from {BACKEND_OPTIONS}")
+    check_qp_solver(options.get("qp_solver", "clarabel"), "cost")
+    check_workers(options.get("workers", 1), options.get("qp_solver", "clarabel"))
+    return options if solver == "exact" else {}
 
 
 @dataclass(frozen=True)
@@ -74,10 +84,15 @@ class NLDMPFConfig:
     :func:`policies.qp.build_cvxpy_qp`, one persistent Clarabel solver per shape, agent by agent) or
     "batched" (every agent's QP condensed to its inputs and solved exactly in one compiled call, about 5x
     faster end to end; the exact solver only: ``sqp.hessian="cost"``)."""
+    workers: int = 1
+    """Threads over which the batched backend's compiled kernels (linearisation, QPs, merit values) spread the
+    agents, one barrier per kernel call (``qp_solver="batched"`` only); each agent's arithmetic is the same
+    on any thread, so every ``workers`` gives the same trajectories, bit for bit."""
 
     def __post_init__(self) -> None:
         check_startup(self.startup)
         check_qp_solver(self.qp_solver, self.sqp.hessian)
+        check_workers(self.workers, self.qp_solver)
         if int(self.horizon) != self.horizon or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon}")
         if not self.epsilon > 0:
@@ -160,7 +175,7 @@ class NLDMPF(FlockingPolicy):
         self.d_beta = sc.d_beta if cfg.d_beta is None else cfg.d_beta
         self.d_l = sc.d_l if cfg.d_l is None else cfg.d_l
         self.problem = NLDMPFProblem(self.model, cfg.horizon, cfg.epsilon, self.d, self.d_beta, cfg.weights,
-                                     cfg.qp_solver)
+                                     cfg.qp_solver, cfg.workers)
         n = len(self.agents)
         self.plans = np.zeros((n, cfg.horizon, self.model.input_dim))  # U*_{i,k-1} = 0 (Algorithm 1)
         self.network.reset(sc.r_c, np.random.default_rng(self.seed))

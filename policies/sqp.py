@@ -26,13 +26,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from flockenv.dynamics import Dynamics, Unicycle, rollout
 from flockenv.geometry import sigma_map, sigma_map_gradient, sigma_map_hessian, sigma_map_scalar
-from policies.compiled_nlp import evaluate_unicycle, linearise_unicycle
+from policies.compiled_nlp import (
+    evaluate_unicycle,
+    evaluate_unicycle_threaded,
+    linearise_unicycle,
+    linearise_unicycle_threaded,
+)
 from policies.condensed_qp import SOLVED as CONDENSED_SOLVED
-from policies.condensed_qp import solve_condensed_qps
+from policies.condensed_qp import solve_condensed_qps, solve_condensed_qps_threaded
 from policies.qp import SOLVED, ClarabelQP, QPData, QPLayout, QPWeights
 
 
@@ -117,6 +123,18 @@ QP_SOLVERS = ("clarabel", "batched")
 agent by agent (:class:`policies.qp.ClarabelQP`, the QP as written in cvxpy by :func:`policies.qp.build_cvxpy_qp`);
 "batched" = the QPs of all agents condensed to their inputs and solved exactly in one compiled call
 (:func:`policies.condensed_qp.solve_condensed_qps`; cost Hessian only, ``hessian="cost"``)."""
+
+
+def check_workers(workers: int, qp_solver: str) -> None:
+    """Raise a ValueError naming the problem if ``workers`` is not a thread count the backend can use."""
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if workers > 1 and qp_solver != "batched":
+        raise ValueError(f"workers={workers} spreads the compiled kernels of qp_solver='batched' over threads; "
+                         f"qp_solver={qp_solver!r} runs in one thread (use qp_solver='batched' or workers=1)")
+    if workers > numba.config.NUMBA_NUM_THREADS:
+        raise ValueError(f"workers={workers} is more than numba's {numba.config.NUMBA_NUM_THREADS} threads "
+                         "(NUMBA_NUM_THREADS)")
 
 
 def check_qp_solver(qp_solver: str, hessian: str) -> None:
@@ -218,8 +236,11 @@ class NLDMPFProblem:
     """Evaluates, linearises and solves the NLPs of Problems 2-4 for batches of agents."""
 
     def __init__(self, model: Dynamics, horizon: int, epsilon: float, d: float, d_beta: float,
-                 weights: CostWeights, qp_solver: str = "clarabel") -> None:
+                 weights: CostWeights, qp_solver: str = "clarabel", workers: int = 1) -> None:
         check_qp_solver(qp_solver, "cost")
+        check_workers(workers, qp_solver)
+        self.workers = int(workers)
+        """Threads of the batched backend's compiled kernels (every agent's arithmetic the same on any thread)."""
         self.qp_solver = qp_solver
         """:data:`QP_SOLVERS`: Clarabel agent by agent, or every agent's condensed QP in one compiled call."""
         self.model = model
@@ -409,9 +430,23 @@ class NLDMPFProblem:
 
     def _linearise_compiled(self, probs: LocalProblems, it: Iterate) -> dict[str, np.ndarray]:
         """:meth:`linearise` (exact derivatives, no duals) by :func:`policies.compiled_nlp.linearise_unicycle`."""
-        A, B, c, G, e, Gb, eb = linearise_unicycle(probs.x0, it.X, it.U, probs.nb_pred, probs.n_neighbours,
-                                                   probs.beta, probs.n_obstacles, *self._model_constants())
+        kernel = linearise_unicycle if self.workers == 1 else linearise_unicycle_threaded
+        A, B, c, G, e, Gb, eb = kernel(probs.x0, it.X, it.U, probs.nb_pred, probs.n_neighbours, probs.beta,
+                                       probs.n_obstacles, *self._model_constants())
         return {"A": A, "B": B, "c": c, "G": G, "e": e, "Gb": Gb, "eb": eb, "x_target": self.state_weights(probs)[1]}
+
+    def _evaluate_compiled(self, probs: LocalProblems, it: Iterate, rows: np.ndarray,
+                           alpha: np.ndarray | None = None, step: Iterate | None = None) -> np.ndarray:
+        """:meth:`evaluate` (no penalties) of agents ``rows`` at ``it + alpha step`` (at ``it`` without a step)
+        by :func:`policies.compiled_nlp.evaluate_unicycle`: (3, len(rows))."""
+        W, xt = self.state_weights(probs)
+        w = self.weights
+        if step is None:
+            alpha, step = np.zeros(len(probs.x0)), it
+        kernel = evaluate_unicycle if self.workers == 1 else evaluate_unicycle_threaded
+        return kernel(rows, alpha, probs.x0, *it.arrays(), *step.arrays(), probs.nb_pred, probs.n_neighbours,
+                      probs.beta, probs.n_obstacles, W, xt, self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs),
+                      *self._model_constants())
 
     def qp_for(self, n_nb: int, n_obs: int, has_ref: bool, hessian: str = "cost") -> ClarabelQP:
         """The persistent QP solver of one problem shape and Hessian kind (:data:`HESSIANS`, cached)."""
@@ -440,6 +475,8 @@ class NLDMPFProblem:
     def solve(self, probs: LocalProblems, start: Iterate, settings: SQPSettings) -> SQPResult:
         """Algorithm 1, lines 5-10: up to N_SQP SQP iterations from ``start``."""
         check_qp_solver(self.qp_solver, settings.hessian)
+        if self.workers > 1:
+            numba.set_num_threads(self.workers)  # this thread's parallel kernels (numba's setting is per thread)
         B = len(probs.x0)
         it = start.copy()
         active = np.ones(B, dtype=bool)
@@ -543,7 +580,8 @@ class NLDMPFProblem:
         def take(a: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(a[rows])
 
-        U, X, sm, sp, sb, y_dyn, y_plus, y_minus, y_beta, biggest, status, _ = solve_condensed_qps(
+        kernel = solve_condensed_qps if self.workers == 1 else solve_condensed_qps_threaded
+        U, X, sm, sp, sb, y_dyn, y_plus, y_minus, y_beta, biggest, status, _ = kernel(
             take(lin["A"]), take(lin["B"]), take(lin["c"]), take(lin["G"]), take(lin["e"]), take(lin["Gb"]),
             take(lin["eb"]), take(lin["x_target"]), take(W), take(probs.n_neighbours), take(probs.n_obstacles),
             take(it.U), self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs), self.u_max)
@@ -595,11 +633,7 @@ class NLDMPFProblem:
         """(3, B): cost J, l1 and max norm of the constraint violation, per agent; with ``penalties``
         a fourth row, the Han-Powell weighted violation (:meth:`weighted_violation`)."""
         if self._compiled and penalties is None:
-            W, xt = self.state_weights(probs)
-            w = self.weights
-            return evaluate_unicycle(probs.x0, it.U, it.X, it.s_minus, it.s_plus, it.s_beta, probs.nb_pred,
-                                     probs.n_neighbours, probs.beta, probs.n_obstacles, W, xt, self.R,
-                                     float(w.q_rep), float(w.q_attr), float(w.q_obs), *self._model_constants())
+            return self._evaluate_compiled(probs, it, np.arange(len(probs.x0)))
         h, g = self.constraint_residuals(probs, it)
         rows = [self.cost(probs, it), *_violation_norms(h, g)]
         if penalties is not None:
@@ -640,11 +674,20 @@ class NLDMPFProblem:
         alpha = np.where(active, 1.0, 0.0)
         values = current.copy()
         pending = active.copy()
+        compiled = self._compiled and penalties is None
         for k in range(settings.max_backtracks + 1):
-            trial = self.evaluate(probs, it.axpy(alpha, step), penalties)
-            values[:, pending] = trial[:, pending]
-            ok = merit(trial) <= phi0 + settings.armijo_eta * alpha * np.minimum(slope, 0.0) + 1e-12 * np.abs(phi0)
-            pending &= ~ok
+            if compiled:  # the batched backend: only the agents still backtracking, at it + alpha step
+                rows = np.flatnonzero(pending)
+                trial = self._evaluate_compiled(probs, it, rows, alpha, step)
+                values[:, rows] = trial
+                ok = (trial[0] + mu[rows] * trial[1] <= phi0[rows] + settings.armijo_eta * alpha[rows]
+                      * np.minimum(slope[rows], 0.0) + 1e-12 * np.abs(phi0[rows]))
+                pending[rows[ok]] = False
+            else:
+                trial = self.evaluate(probs, it.axpy(alpha, step), penalties)
+                values[:, pending] = trial[:, pending]
+                ok = merit(trial) <= phi0 + settings.armijo_eta * alpha * np.minimum(slope, 0.0) + 1e-12 * np.abs(phi0)
+                pending &= ~ok
             if not pending.any() or k == settings.max_backtracks:
                 break  # agents still pending take the shortest step
             alpha[pending] *= settings.backtrack

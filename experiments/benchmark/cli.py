@@ -37,6 +37,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="NLDMPF QP backends, timed side by side (nldmpf; the original solver: clarabel only)")
     parser.add_argument("--nldmpf-sizes", type=int, nargs="+", default=[20, 100, 320, 1000],
                         help="swarm sizes N at the paper's density (nldmpf-scale)")
+    parser.add_argument("--nldmpf-workers", type=int, nargs="+", default=[1, 2],
+                        help="threads of the batched backend's kernels, timed side by side (nldmpf-scale)")
     parser.add_argument("--nldmpf-scale-steps", type=int, default=20,
                         help="control steps timed per size, from a random start (nldmpf-scale)")
     parser.add_argument("--nldmpf-steps", type=int, default=1000,
@@ -65,6 +67,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name in ("nldmpf_steps", "nldmpf_scale_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if min(args.nldmpf_workers) < 1:
+        parser.error(f"--nldmpf-workers must be >= 1, got {args.nldmpf_workers}")
     if min(args.nldmpf_sizes) < 1:
         parser.error(f"--nldmpf-sizes must be >= 1, got {args.nldmpf_sizes}")
     return args

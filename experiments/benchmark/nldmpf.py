@@ -178,12 +178,12 @@ def scaled_swarm_options(n: int, scenario: str = "obstacles") -> dict[str, Any]:
     return {"n_agents": n, "init_low": (centre - half).tolist(), "init_high": (centre + half).tolist()}
 
 
-def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0) -> dict[str, Any]:
+def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0, workers: int = 1) -> dict[str, Any]:
     """Wall time of each NLDMPF control step (all agents' SQPs) for ``n`` robots from a random start."""
     import flockenv
     from policies import NLDMPF
 
-    policy = NLDMPF.from_paper("obstacles", qp_solver=qp_solver)
+    policy = NLDMPF.from_paper("obstacles", qp_solver=qp_solver, workers=workers)
     env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="random", max_steps=steps,
                                 **policy.env_kwargs, **scaled_swarm_options(n))
     obs, _ = env.reset(seed=seed)
@@ -197,7 +197,8 @@ def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0) -> dict
     times = 1e3 * np.asarray(times)
     stats = policy.stats()
     budget = 1e3 * policy.dt
-    return {"n_agents": n, "qp_solver": qp_solver, "steps": steps, "mean_ms_per_control_step": float(times.mean()),
+    return {"n_agents": n, "qp_solver": qp_solver, "workers": workers, "steps": steps,
+            "mean_ms_per_control_step": float(times.mean()),
             "max_ms_per_control_step": float(times.max()), "real_time_budget_ms": budget,
             "x_real_time": budget / float(times.mean()), "ms_per_agent_step": float(times.mean()) / n,
             "mean_sqp_iterations": stats["mean_sqp_iterations"], "qp_failures": stats["qp_failures"]}
@@ -209,14 +210,16 @@ def bench_nldmpf_scale(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     for n in args.nldmpf_sizes:
         for qp_solver in dict.fromkeys(args.qp_solver):
-            row = time_nldmpf_swarm(n, args.nldmpf_scale_steps, qp_solver)
-            base = next((r for r in rows if r["n_agents"] == n and r["qp_solver"] == "clarabel"), None)
-            row["vs_clarabel"] = (base["mean_ms_per_control_step"] / row["mean_ms_per_control_step"]
-                                  if base is not None else float("nan"))
-            rows.append(row)
-            print(f"  N={n:5d} QPs by {qp_solver}: {row['mean_ms_per_control_step']:.1f} ms per control step "
-                  f"(max {row['max_ms_per_control_step']:.1f})", file=sys.stderr, flush=True)
-    table = format_table(rows, [("n_agents", "N", "d"), ("qp_solver", "QPs", "s"), ("steps", "steps", "d"),
+            for workers in dict.fromkeys(args.nldmpf_workers if qp_solver == "batched" else [1]):
+                row = time_nldmpf_swarm(n, args.nldmpf_scale_steps, qp_solver, workers=workers)
+                base = next((r for r in rows if r["n_agents"] == n and r["qp_solver"] == "clarabel"), None)
+                row["vs_clarabel"] = (base["mean_ms_per_control_step"] / row["mean_ms_per_control_step"]
+                                      if base is not None else float("nan"))
+                rows.append(row)
+                print(f"  N={n:5d} QPs by {qp_solver}, {workers} worker(s): {row['mean_ms_per_control_step']:.1f} ms "
+                      f"per control step (max {row['max_ms_per_control_step']:.1f})", file=sys.stderr, flush=True)
+    table = format_table(rows, [("n_agents", "N", "d"), ("qp_solver", "QPs", "s"), ("workers", "workers", "d"),
+                                ("steps", "steps", "d"),
                                 ("mean_ms_per_control_step", "ms/control step", ".1f"),
                                 ("max_ms_per_control_step", "hardest", ".1f"),
                                 ("x_real_time", "x real time", ".2f"), ("ms_per_agent_step", "ms/agent-step", ".3f"),

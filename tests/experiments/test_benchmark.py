@@ -68,7 +68,8 @@ def test_benchmark_nldmpf_sections_time_both_qp_backends(tmp_path):
     from experiments.benchmark import nldmpf
 
     args = benchmark.parse_args(["nldmpf", "--solver", "exact", "--n-sqp", "1", "--nldmpf-steps", "4",
-                                 "--nldmpf-sizes", "6", "--nldmpf-scale-steps", "2", "--out", str(tmp_path)])
+                                 "--nldmpf-sizes", "6", "--nldmpf-scale-steps", "2", "--nldmpf-workers", "1",
+                                 "--out", str(tmp_path)])
     rows = nldmpf.bench_nldmpf(args)["rows"]
     assert [r["qp_solver"] for r in rows] == ["clarabel", "batched"]
     assert np.isnan(rows[0]["mean_ms_per_agent_step_vs_clarabel"]) and rows[1]["mean_ms_per_agent_step_vs_clarabel"] > 0

@@ -19,7 +19,7 @@ PAPER_NLDMPF = compare.PAPER_TABLE_1["nldmpf"]
 
 def _row(spec: str, duration: float | None = None, qp_solver: str = "clarabel") -> dict:
     [(name, record, _)] = compare.run_policies([spec], "obstacles", "paper", duration, 5.0, 0, False,
-                                               qp_solver=qp_solver)
+                                               nldmpf={"qp_solver": qp_solver})
     assert name == spec and record.policy_stats.get("fallbacks", 0) == 0
     return record.summary
 
@@ -78,7 +78,8 @@ def test_fig2_final_irregularity_per_n_sqp(solver, qp_solver):
     below 0.01 for 10 and 100); the exact solver reaches a regular lattice at every N_SQP (< 0.01), with
     either QP backend.
     """
-    rows = sqp_iterations.run([1, 3, 10, 100], 50.0, progress=False, solvers=(solver,), qp_solver=qp_solver)
+    rows = sqp_iterations.run([1, 3, 10, 100], 50.0, progress=False, solvers=(solver,),
+                               nldmpf={"qp_solver": qp_solver})
     final = {r["n_sqp"]: r["J_q_final"] for r in rows}
     assert all(r["qp_failures"] == 0 for r in rows)
     if solver == "original":

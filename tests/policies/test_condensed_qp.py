@@ -635,3 +635,47 @@ def test_batched_qp_failure_falls_back_and_is_counted(monkeypatch):
         assert np.allclose(actions[a], np.clip(shifted[i, 0], -1, 1))
         assert policy.info[a]["fallback"] and policy.info[a]["qp_failures"] == 1
     assert policy.stats()["fallbacks"] == 20 and policy.stats()["qp_failures"] == 20
+
+
+def test_workers_give_the_same_trajectory_bit_for_bit():
+    """``workers=2`` spreads the compiled kernels' agents over two threads: every input the same, bit for bit."""
+    from experiments.benchmark.nldmpf import scaled_swarm_options
+
+    actions = {}
+    for workers in (1, 2):
+        policy = NLDMPF.from_paper("obstacles", qp_solver="batched", workers=workers)
+        env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="random", max_steps=6,
+                                    dtype="float64", **scaled_swarm_options(60))
+        obs, _ = env.reset(seed=1)
+        policy.reset(env)
+        steps = []
+        while env.agents:
+            act = policy.act(obs)
+            steps.append(np.stack(list(act.values())))
+            obs, *_ = env.step(act)
+        actions[workers] = np.array(steps)
+        assert policy.stats()["qp_failures"] == 0
+    np.testing.assert_array_equal(actions[1], actions[2])
+
+
+@pytest.mark.parametrize("options,match", [({"workers": 0}, "positive integer"), ({"workers": 2}, "qp_solver"),
+                                           ({"workers": 1.5}, "positive integer"),
+                                           ({"workers": 10**6, "qp_solver": "batched"}, "NUMBA_NUM_THREADS")])
+def test_workers_are_validated(options, match):
+    with pytest.raises(ValueError, match=match):
+        NLDMPFConfig.from_paper("obstacles", **options)
+
+
+def test_script_options_pick_the_backend_of_the_exact_rows_only():
+    from experiments import compare
+    from policies.nldmpf import backend_for
+
+    assert backend_for("original", {"qp_solver": "batched", "workers": 2}) == {}
+    args = compare.parse_args(["--qp-solver", "batched", "--nldmpf-workers", "2"])
+    policies = [compare.make_policy(spec, "obstacles", compare.nldmpf_options(args))
+                for spec in ("nldmpf", "nldmpf-original")]
+    assert [(p.config.qp_solver, p.config.workers) for p in policies] == [("batched", 2), ("clarabel", 1)]
+    with pytest.raises(SystemExit):
+        compare.parse_args(["--nldmpf-workers", "2"])  # threads need the batched backend
+    with pytest.raises(ValueError, match="unknown NLDMPF backend option"):
+        backend_for("exact", {"qp_solvers": "batched"})
