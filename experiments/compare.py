@@ -8,17 +8,17 @@ overwritten): ``summary.json``, ``table.csv``, ``fig3_distances.png``,
 ``fig4_trajectories.png`` and ``trajectory_<policy>.npz``.
 
 Both controllers use the original simulation's start-up (no neighbours at the first control
-step, :data:`policies.base.STARTUPS`). NLDMPF is run with both solvers (``--solver both``):
-``nldmpf`` is this project's exact-Hessian SQP, ``nldmpf-original`` the original's
-quasi-Newton SQP emulated (:meth:`policies.sqp.SQPSettings.original`).
+step, :data:`policies.base.STARTUPS`). NLDMPF is run with this project's exact-Hessian SQP (row
+``nldmpf``); ``--solver both`` adds ``nldmpf-original``, the original's quasi-Newton SQP emulated
+(:meth:`policies.sqp.SQPSettings.original`; about seven minutes), ``--solver original`` runs it alone.
 
 ``min_d_a`` leaves out the first ``--transient-skip`` seconds (default 5 s): the paper's
 Table 1 value leaves out the initial transient, in which the randomly placed robots are
 still closer than d (see the reference notes). ``--transient-skip 0`` keeps everything.
 
     python -m experiments.compare                      # the paper's comparison
-    python -m experiments.compare --solver exact       # one NLDMPF row (this project's solver)
-    python -m experiments.compare --solver exact --qp-solver batched   # its QPs in one compiled call (~5x faster)
+    python -m experiments.compare --solver both        # + the original's solver emulated (~7 min more)
+    python -m experiments.compare --qp-solver batched  # NLDMPF's QPs in one compiled call (6-10x faster)
     python -m experiments.compare --seeds 20           # Monte Carlo over random initial states
     python -m experiments.compare --perturb 1e-3       # spread over 8 perturbations of the paper's start
     python -m experiments.compare --policies nldmpf olfati-saber runs/ppo/model.zip
@@ -351,9 +351,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--policies", nargs="+", default=["nldmpf", "olfati-saber"],
                         help="nldmpf, nldmpf-original, olfati-saber, distilled (the shipped student) and/or paths of "
                              "saved learned policies (an SB3 .zip or a student .npz); NAME=SPEC names a policy's rows")
-    parser.add_argument("--solver", default="both", choices=[*NLDMPF_BY_SOLVER, "both"],
+    parser.add_argument("--solver", default="exact", choices=[*NLDMPF_BY_SOLVER, "both"],
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
-                             "quasi-Newton SQP emulated (row nldmpf-original) or both (default)")
+                             "quasi-Newton SQP emulated (row nldmpf-original, ~7 min) or both; default exact")
     add_nldmpf_arguments(parser)
     parser.add_argument("--scenario", default="obstacles", choices=sorted(flockenv.SCENARIOS))
     parser.add_argument("--initial-states", default="paper", choices=["paper", "random"])

@@ -444,20 +444,29 @@ def solve_condensed_qps(A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, 
     like their inputs, zero where padded), the largest multiplier magnitude per agent, the status
     (:data:`STATUS`) and the Newton iterations.
     """
+    return solve_condensed_qps_of(np.arange(c.shape[0]), A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs,
+                                  U_start, R, q_rep, q_attr, q_obs, u_max, max_newton)
+
+
+@_jit
+def solve_condensed_qps_of(rows, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr,
+                           q_obs, u_max, max_newton=MAX_NEWTON):
+    """:func:`solve_condensed_qps` of the agents ``rows`` only (the SQP's agents still iterating), read from and
+    written to the rows of full-size arrays (the other rows' outputs stay zero, status 0): no copies."""
     out = _allocate(c.shape[0], c.shape[1], c.shape[2], Bu.shape[3], G.shape[2], Gb.shape[2])
-    for b in range(c.shape[0]):
-        _solve_agent(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr, q_obs,
-                     u_max, max_newton, *out)
+    for r in range(len(rows)):
+        _solve_agent(rows[r], A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr,
+                     q_obs, u_max, max_newton, *out)
     return out
 
 
 @_jit_threads
-def solve_condensed_qps_threaded(A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr,
-                                 q_obs, u_max, max_newton=MAX_NEWTON):
-    """:func:`solve_condensed_qps` with the agents spread over numba's threads (``numba.set_num_threads``): the
-    same arithmetic per agent, so the same bits."""
+def solve_condensed_qps_threaded(rows, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep,
+                                 q_attr, q_obs, u_max, max_newton=MAX_NEWTON):
+    """:func:`solve_condensed_qps_of` with the agents spread over numba's threads (``numba.set_num_threads``):
+    the same arithmetic per agent, so the same bits."""
     out = _allocate(c.shape[0], c.shape[1], c.shape[2], Bu.shape[3], G.shape[2], Gb.shape[2])
-    for b in numba.prange(c.shape[0]):
-        _solve_agent(b, A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr, q_obs,
-                     u_max, max_newton, *out)
+    for r in numba.prange(len(rows)):
+        _solve_agent(rows[r], A, Bu, c, G, e, Gb, eb, x_target, w_state, n_nb, n_obs, U_start, R, q_rep, q_attr,
+                     q_obs, u_max, max_newton, *out)
     return out

@@ -5,12 +5,14 @@ states and last plans its neighbours broadcast over the :class:`~policies.networ
 (shifted by one step with a zero appended and simulated forward, eqs. 4-5), the
 beta-agents it senses (eqs. 21-22) and its reference (eq. 17). For speed the agents'
 problems are evaluated and linearised together, batched over agents; each agent's QP is
-still its own (:mod:`policies.sqp`, :mod:`policies.qp`).
+still its own: solved by Clarabel agent by agent (``qp_solver="clarabel"``, :mod:`policies.qp`),
+or condensed and solved with every other agent's in one compiled call (``qp_solver="batched"``,
+:mod:`policies.condensed_qp`, optionally on several threads: ``workers``).
 
 >>> import flockenv
 >>> from policies import NLDMPF
 >>> env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64")
->>> policy = NLDMPF.from_paper("obstacles")
+>>> policy = NLDMPF.from_paper("obstacles")  # or qp_solver="batched", workers=2 for large swarms
 >>> observations, infos = env.reset(seed=0)
 >>> policy.reset(env)
 >>> actions = policy.act(observations)

@@ -38,7 +38,7 @@ from policies.compiled_nlp import (
     linearise_unicycle_threaded,
 )
 from policies.condensed_qp import SOLVED as CONDENSED_SOLVED
-from policies.condensed_qp import solve_condensed_qps, solve_condensed_qps_threaded
+from policies.condensed_qp import solve_condensed_qps_of, solve_condensed_qps_threaded
 from policies.qp import SOLVED, ClarabelQP, QPData, QPLayout, QPWeights
 
 
@@ -576,23 +576,19 @@ class NLDMPFProblem:
         :meth:`_record_qp_solution` does for one Clarabel solution. Returns which of ``rows`` were solved."""
         W, _ = self.state_weights(probs)
         w = self.weights
-
-        def take(a: np.ndarray) -> np.ndarray:
-            return np.ascontiguousarray(a[rows])
-
-        kernel = solve_condensed_qps if self.workers == 1 else solve_condensed_qps_threaded
+        kernel = solve_condensed_qps_of if self.workers == 1 else solve_condensed_qps_threaded
         U, X, sm, sp, sb, y_dyn, y_plus, y_minus, y_beta, biggest, status, _ = kernel(
-            take(lin["A"]), take(lin["B"]), take(lin["c"]), take(lin["G"]), take(lin["e"]), take(lin["Gb"]),
-            take(lin["eb"]), take(lin["x_target"]), take(W), take(probs.n_neighbours), take(probs.n_obstacles),
-            take(it.U), self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs), self.u_max)
-        ok = status == CONDENSED_SOLVED
+            rows, lin["A"], lin["B"], lin["c"], lin["G"], lin["e"], lin["Gb"], lin["eb"], lin["x_target"], W,
+            probs.n_neighbours, probs.n_obstacles, it.U, self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs),
+            self.u_max)
+        ok = status[rows] == CONDENSED_SOLVED
         done = rows[ok]
         for name, new in (("U", U), ("X", X), ("s_minus", sm), ("s_plus", sp), ("s_beta", sb)):
-            getattr(step, name)[done] = new[ok] - getattr(it, name)[done]  # padded entries stay 0
-        lam[done] = biggest[ok]
+            getattr(step, name)[done] = new[done] - getattr(it, name)[done]  # padded entries stay 0
+        lam[done] = biggest[done]
         if duals is not None:
             for name, new in (("dyn", y_dyn), ("plus", y_plus), ("minus", y_minus), ("beta", y_beta)):
-                duals[name][done] = new[ok]
+                duals[name][done] = new[done]
         return ok
 
     def _record_qp_solution(self, b: int, lay: QPLayout, z: np.ndarray, dual: np.ndarray, it: Iterate, step: Iterate,

@@ -617,7 +617,7 @@ def test_batched_qp_failure_falls_back_and_is_counted(monkeypatch):
     policy.reset(env)
     obs, *_ = env.step(policy.act(obs))
     previous = policy.plans.copy()
-    real = sqp_module.solve_condensed_qps
+    real = sqp_module.solve_condensed_qps_of
     calls = []
 
     def failing(*args, **kwargs):
@@ -626,7 +626,7 @@ def test_batched_qp_failure_falls_back_and_is_counted(monkeypatch):
         calls.append(len(out[10]))
         return tuple(out)
 
-    monkeypatch.setattr(sqp_module, "solve_condensed_qps", failing)
+    monkeypatch.setattr(sqp_module, "solve_condensed_qps_of", failing)
     actions = policy.act(obs)
     assert calls == [20]  # one call for the whole batch, then nobody is active
     shifted = np.zeros_like(previous)
