@@ -12,8 +12,9 @@ without reference) is
 
 in Z = (U, X, s-, s+, s_b) (eq. 27). Agents are stacked in a batch, padded to the
 largest neighbour count V and obstacle count W (valid entries first, then padding), so
-that evaluation and linearisation are vectorised over agents; each agent's QP is
-solved with its own shape (:mod:`policies.qp`).
+that evaluation and linearisation (a :class:`Linearisation`) are vectorised over agents; each
+iteration's QPs go to a QP backend (:mod:`policies.qp_backends`: Clarabel agent by agent, or all
+agents condensed in one compiled call).
 
 The SQP (Sec. 2.4) linearises the constraints with exact Jacobians, keeps the exact,
 constant cost Hessian (Remark 1), and globalises with an Armijo backtracking line
@@ -37,9 +38,14 @@ from policies.compiled_nlp import (
     linearise_unicycle,
     linearise_unicycle_threaded,
 )
-from policies.condensed_qp import SOLVED as CONDENSED_SOLVED
-from policies.condensed_qp import solve_condensed_qps_of, solve_condensed_qps_threaded
-from policies.qp import SOLVED, ClarabelQP, QPData, QPLayout, QPWeights
+from policies.qp import ClarabelQP, QPData
+from policies.qp_backends import (  # noqa: F401 - QP_SOLVERS, check_workers: re-exported for callers of this module
+    QP_SOLVERS,
+    ClarabelBackend,
+    check_qp_solver,
+    check_workers,
+    make_qp_backend,
+)
 
 
 @dataclass(frozen=True)
@@ -116,36 +122,34 @@ class Iterate:
         return Iterate(*(x.copy() for x in self.arrays()))
 
 
+@dataclass
+class Linearisation:
+    """The dynamics (28.a) and the distance constraints (28.b-d) linearised at an iterate, batched and padded as
+    :class:`LocalProblems` (the data of every agent's QP, :mod:`policies.qp`)."""
+
+    A: np.ndarray
+    """(B, H, n, n) df/dx at (x_{l-1}, u_l); A[:, 0] is unused (x_0 is data)."""
+    B: np.ndarray
+    """(B, H, n, m) df/du."""
+    c: np.ndarray
+    """(B, H, n) affine terms: x_l = A_l x_{l-1} + B_l u_l + c_l (c_0 includes A_0 x_0)."""
+    G: np.ndarray
+    """(B, H, V, 2) d Delta / d q_l (eq. 9)."""
+    e: np.ndarray
+    """(B, H, V) offsets: the linearised Delta = G . q_l + e."""
+    Gb: np.ndarray
+    """(B, H, W, 2) d Delta^beta / d q_l (eq. 24)."""
+    eb: np.ndarray
+    """(B, H, W) offsets of the linearised Delta^beta."""
+    x_target: np.ndarray
+    """(B, H, n) the target of the quadratic state cost (eqs. 15, 20)."""
+    x_hessian: np.ndarray | None = None
+    """(B, H, n, n) the convexified Lagrangian Hessian blocks of the states (``hessian="lagrangian"``), else None."""
+    x_linear: np.ndarray | None = None
+    """(B, H, n) the matching linear term of the states."""
+
+
 HESSIANS = ("cost", "lagrangian", "bfgs")
-
-QP_SOLVERS = ("clarabel", "batched")
-"""How each SQP iteration's QPs are solved: "clarabel" = one persistent Clarabel solver per problem shape,
-agent by agent (:class:`policies.qp.ClarabelQP`, the QP as written in cvxpy by :func:`policies.qp.build_cvxpy_qp`);
-"batched" = the QPs of all agents condensed to their inputs and solved exactly in one compiled call
-(:func:`policies.condensed_qp.solve_condensed_qps`; cost Hessian only, ``hessian="cost"``)."""
-
-
-def check_workers(workers: int, qp_solver: str) -> None:
-    """Raise a ValueError naming the problem if ``workers`` is not a thread count the backend can use."""
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if workers > 1 and qp_solver != "batched":
-        raise ValueError(f"workers={workers} spreads the compiled kernels of qp_solver='batched' over threads; "
-                         f"qp_solver={qp_solver!r} runs in one thread (use qp_solver='batched' or workers=1)")
-    if workers > numba.config.NUMBA_NUM_THREADS:
-        raise ValueError(f"workers={workers} is more than numba's {numba.config.NUMBA_NUM_THREADS} threads "
-                         "(NUMBA_NUM_THREADS)")
-
-
-def check_qp_solver(qp_solver: str, hessian: str) -> None:
-    """Raise a ValueError naming the problem if ``qp_solver`` is unknown or cannot take ``hessian``'s QPs."""
-    if qp_solver not in QP_SOLVERS:
-        raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {qp_solver!r}")
-    if qp_solver == "batched" and hessian != "cost":
-        raise ValueError(f"qp_solver='batched' solves the QPs with the exact cost Hessian (hessian='cost', "
-                         f"solver='exact'); hessian={hessian!r} (the original solver's BFGS or the Lagrangian "
-                         f"Hessian) needs qp_solver='clarabel'")
-
 
 @dataclass(frozen=True)
 class SQPSettings:
@@ -237,8 +241,9 @@ class NLDMPFProblem:
 
     def __init__(self, model: Dynamics, horizon: int, epsilon: float, d: float, d_beta: float,
                  weights: CostWeights, qp_solver: str = "clarabel", workers: int = 1) -> None:
-        check_qp_solver(qp_solver, "cost")
-        check_workers(workers, qp_solver)
+        self.backend = make_qp_backend(qp_solver, workers)
+        """The QP backend (:mod:`policies.qp_backends`) of every SQP iteration."""
+        self._clarabel = self.backend if isinstance(self.backend, ClarabelBackend) else ClarabelBackend()
         self.workers = int(workers)
         """Threads of the batched backend's compiled kernels (every agent's arithmetic the same on any thread)."""
         self.qp_solver = qp_solver
@@ -265,7 +270,6 @@ class NLDMPFProblem:
         self.weights = weights
         self.u_max = np.asarray(model.u_max, dtype=float)
         self._pattern_A, self._pattern_B = _jacobian_pattern(model)
-        self._qps: dict[tuple[int, int, bool, bool], ClarabelQP] = {}
         self._compiled = qp_solver == "batched" and isinstance(model, Unicycle)
         """Linearise and evaluate with the compiled twins of :mod:`policies.compiled_nlp` (batched backend only:
         the Clarabel backend keeps the NumPy path, bit for bit as before)."""
@@ -311,7 +315,7 @@ class NLDMPFProblem:
         return Iterate(2.0 * self.R * it.U, 2.0 * W[:, None] * (it.X - xt), 2.0 * w.q_rep * it.s_minus,
                        2.0 * w.q_attr * it.s_plus, 2.0 * w.q_obs * it.s_beta)
 
-    def lagrangian_gradient(self, probs: LocalProblems, it: Iterate, lin: dict[str, np.ndarray],
+    def lagrangian_gradient(self, probs: LocalProblems, it: Iterate, lin: Linearisation,
                             duals: dict[str, np.ndarray]) -> Iterate:
         """grad_Z of L = J + sum lam c over the nonlinear rows (28.a-d), at ``it`` linearised as ``lin``.
 
@@ -321,12 +325,12 @@ class NLDMPFProblem:
         """
         g = self.cost_gradient(probs, it)
         lam = duals["dyn"]
-        gU = g.U - np.einsum("bhij,bhi->bhj", lin["B"], lam)  # row l: -df/du_l
+        gU = g.U - np.einsum("bhij,bhi->bhj", lin.B, lam)  # row l: -df/du_l
         gX = g.X + lam  # row l: +x_l
-        gX[:, :-1] -= np.einsum("bhij,bhi->bhj", lin["A"][:, 1:], lam[:, 1:])  # row l: -df/dx_{l-1}
+        gX[:, :-1] -= np.einsum("bhij,bhi->bhj", lin.A[:, 1:], lam[:, 1:])  # row l: -df/dx_{l-1}
         nb, bm = probs.nb_mask[:, None], probs.beta_mask[:, None]
-        gX[..., :2] += np.einsum("bhv,bhvk->bhk", (duals["plus"] - duals["minus"]) * nb, lin["G"])
-        gX[..., :2] -= np.einsum("bhw,bhwk->bhk", duals["beta"] * bm, lin["Gb"])
+        gX[..., :2] += np.einsum("bhv,bhvk->bhk", (duals["plus"] - duals["minus"]) * nb, lin.G)
+        gX[..., :2] -= np.einsum("bhw,bhwk->bhk", duals["beta"] * bm, lin.Gb)
         return Iterate(gU, gX, g.s_minus - duals["minus"] * nb, g.s_plus - duals["plus"] * nb,
                        g.s_beta - duals["beta"] * bm)
 
@@ -368,7 +372,7 @@ class NLDMPFProblem:
     # ------------------------------------------------------------------ linearisation
 
     def linearise(self, probs: LocalProblems, it: Iterate, duals: dict[str, np.ndarray] | None = None,
-                  derivatives: str = "exact") -> dict[str, np.ndarray]:
+                  derivatives: str = "exact") -> Linearisation:
         """Jacobians of (28.a) and of Delta, Delta^beta at the iterate, batched.
 
         ``derivatives`` "exact" (analytic) or "forward" (forward differences, as fmincon computes
@@ -405,7 +409,7 @@ class NLDMPFProblem:
         e = delta - np.sum(G * q[:, :, None], axis=-1)
         eb = delta_b - np.sum(Gb * q[:, :, None], axis=-1)
         W, x_target = self.state_weights(probs)
-        lin = {"A": A, "B": B, "c": c, "G": G, "e": e, "Gb": Gb, "eb": eb, "x_target": x_target}
+        lin = Linearisation(A, B, c, G, e, Gb, eb, x_target)
         if duals is not None:
             n = self.model.state_dim
             M = np.zeros(it.X.shape + (n,))
@@ -420,20 +424,20 @@ class NLDMPFProblem:
             vals, vecs = np.linalg.eigh(M)
             M = np.einsum("...ik,...k,...jk->...ij", vecs, np.maximum(vals, 0.0), vecs)  # PSD projection
             grad = 2.0 * W[:, None, :] * (it.X - x_target)
-            lin["x_hessian"] = M
-            lin["x_linear"] = grad - np.einsum("bhij,bhj->bhi", M, it.X)
+            lin.x_hessian = M
+            lin.x_linear = grad - np.einsum("bhij,bhj->bhi", M, it.X)
         return lin
 
     def _model_constants(self) -> tuple[float, float, float, float, float, float]:
         m = self.model
         return self.eps, self.sigma_d, self.sigma_d_beta, float(m.dt), float(m.mass), float(m.inertia)
 
-    def _linearise_compiled(self, probs: LocalProblems, it: Iterate) -> dict[str, np.ndarray]:
+    def _linearise_compiled(self, probs: LocalProblems, it: Iterate) -> Linearisation:
         """:meth:`linearise` (exact derivatives, no duals) by :func:`policies.compiled_nlp.linearise_unicycle`."""
         kernel = linearise_unicycle if self.workers == 1 else linearise_unicycle_threaded
         A, B, c, G, e, Gb, eb = kernel(probs.x0, it.X, it.U, probs.nb_pred, probs.n_neighbours, probs.beta,
                                        probs.n_obstacles, *self._model_constants())
-        return {"A": A, "B": B, "c": c, "G": G, "e": e, "Gb": Gb, "eb": eb, "x_target": self.state_weights(probs)[1]}
+        return Linearisation(A, B, c, G, e, Gb, eb, self.state_weights(probs)[1])
 
     def _evaluate_compiled(self, probs: LocalProblems, it: Iterate, rows: np.ndarray,
                            alpha: np.ndarray | None = None, step: Iterate | None = None) -> np.ndarray:
@@ -449,26 +453,16 @@ class NLDMPFProblem:
                       *self._model_constants())
 
     def qp_for(self, n_nb: int, n_obs: int, has_ref: bool, hessian: str = "cost") -> ClarabelQP:
-        """The persistent QP solver of one problem shape and Hessian kind (:data:`HESSIANS`, cached)."""
-        key = (int(n_nb), int(n_obs), bool(has_ref), str(hessian))
-        qp = self._qps.get(key)
-        if qp is None:
-            layout = QPLayout(self.H, self.model.state_dim, self.model.input_dim, key[0], key[1])
-            W = n_nb * self.Qx + (self.Qg if has_ref else 0.0)
-            w = self.weights
-            weights = QPWeights(self.R, W, w.q_rep, w.q_attr, w.q_obs)
-            qp = ClarabelQP(layout, weights, self.u_max, self._pattern_A, self._pattern_B,
-                            dense_state_hessian=hessian == "lagrangian", full_hessian=hessian == "bfgs")
-            self._qps[key] = qp
-        return qp
+        """The persistent Clarabel QP of one problem shape and Hessian kind (:data:`HESSIANS`, cached)."""
+        return self._clarabel.qp_for(self, n_nb, n_obs, has_ref, hessian)
 
-    def qp_data(self, lin: dict[str, np.ndarray], b: int, n_nb: int, n_obs: int) -> QPData:
+    def qp_data(self, lin: Linearisation, b: int, n_nb: int, n_obs: int) -> QPData:
         """The unpadded QP data of agent b."""
-        hess = lin.get("x_hessian")
-        return QPData(A=lin["A"][b], B=lin["B"][b], c=lin["c"][b], G=lin["G"][b, :, :n_nb], e=lin["e"][b, :, :n_nb],
-                      Gb=lin["Gb"][b, :, :n_obs], eb=lin["eb"][b, :, :n_obs], x_target=lin["x_target"][b],
+        hess = lin.x_hessian
+        return QPData(A=lin.A[b], B=lin.B[b], c=lin.c[b], G=lin.G[b, :, :n_nb], e=lin.e[b, :, :n_nb],
+                      Gb=lin.Gb[b, :, :n_obs], eb=lin.eb[b, :, :n_obs], x_target=lin.x_target[b],
                       x_hessian=None if hess is None else hess[b],
-                      x_linear=None if hess is None else lin["x_linear"][b])
+                      x_linear=None if hess is None else lin.x_linear[b])
 
     # ------------------------------------------------------------------ SQP
 
@@ -494,7 +488,7 @@ class NLDMPFProblem:
                  "beta": np.zeros((B, self.H, W))} if lagrangian or bfgs or settings.merit == "powell" else None
         hessians: dict[int, np.ndarray] = {}  # BFGS matrices, identity at the first iteration of every call
         penalties: dict[str, np.ndarray] | None = None  # Han-Powell merit weights, one per constraint
-        previous: tuple[Iterate, dict[str, np.ndarray]] | None = None
+        previous: tuple[Iterate, Linearisation] | None = None
         update = damped_bfgs_update if settings.bfgs_update == "damped" else halving_bfgs_update
         for _ in range(settings.n_sqp):
             if not active.any():
@@ -508,11 +502,8 @@ class NLDMPFProblem:
             step = Iterate(*(np.zeros_like(x) for x in it.arrays()))
             lam = np.zeros(B)
             rows = np.flatnonzero(active)
-            if self.qp_solver == "batched":
-                ok = self._solve_batched_qps(probs, lin, it, rows, step, lam, duals)
-            else:
-                ok = self._solve_clarabel_qps(probs, lin, it, rows, step, lam, duals, settings.hessian,
-                                              (hessians, grad_f) if bfgs else None)
+            ok = self.backend.solve(self, probs, lin, it, rows, step, lam, duals, settings.hessian,
+                                    (hessians, grad_f) if bfgs else None)
             iterations[rows] += 1
             bad = rows[~ok]
             qp_failures[bad] += 1
@@ -530,7 +521,7 @@ class NLDMPFProblem:
                 active &= ~done
         return SQPResult(it, iterations, converged, failed, qp_failures, norms)
 
-    def _take_step(self, probs: LocalProblems, it: Iterate, step: Iterate, lin: dict[str, np.ndarray],
+    def _take_step(self, probs: LocalProblems, it: Iterate, step: Iterate, lin: Linearisation,
                    active: np.ndarray, settings: SQPSettings, current: tuple, lam: np.ndarray, mu: np.ndarray,
                    penalties: dict[str, np.ndarray] | None, duals: dict[str, np.ndarray] | None):
         """The next iterate of the active agents: with the line search, an Armijo step on the merit function
@@ -546,70 +537,6 @@ class NLDMPFProblem:
             mu = np.maximum(mu, 1.1 * lam + 1e-6)
         alpha, current = self._armijo(probs, it, step, active, settings, current, mu, penalties)
         return it.axpy(alpha, step), current, mu, penalties
-
-    def _solve_clarabel_qps(self, probs: LocalProblems, lin: dict[str, np.ndarray], it: Iterate, rows: np.ndarray,
-                            step: Iterate, lam: np.ndarray, duals: dict[str, np.ndarray] | None, hessian: str,
-                            bfgs: tuple[dict[int, np.ndarray], Iterate] | None) -> np.ndarray:
-        """The QPs of agents ``rows``, one persistent Clarabel solver per shape (:meth:`qp_for`), agent by agent;
-        with ``bfgs`` = (the agents' BFGS matrices, grad J at the iterate) the quasi-Newton QPs. Writes as
-        :meth:`_solve_batched_qps` does; returns which of ``rows`` were solved."""
-        nv, nw = probs.n_neighbours, probs.n_obstacles
-        ok = np.zeros(len(rows), dtype=bool)
-        for r, b in enumerate(rows):
-            qp = self.qp_for(nv[b], nw[b], probs.has_ref[b], hessian)
-            data = self.qp_data(lin, b, nv[b], nw[b])
-            if bfgs is not None:  # min 1/2 (z - z_k)' B (z - z_k) + grad J(z_k)' z over the linearised constraints
-                hessians, grad_f = bfgs
-                P = hessians.setdefault(b, np.eye(qp.layout.n_var))
-                data.hessian = P
-                data.linear = _flat(grad_f, b, nv[b], nw[b]) - P @ _flat(it, b, nv[b], nw[b])
-            status, z, dual = qp.solve(data)
-            if status in SOLVED and np.all(np.isfinite(z)):
-                ok[r] = True
-                lam[b] = self._record_qp_solution(b, qp.layout, z, dual, it, step, duals)
-        return ok
-
-    def _solve_batched_qps(self, probs: LocalProblems, lin: dict[str, np.ndarray], it: Iterate, rows: np.ndarray,
-                           step: Iterate, lam: np.ndarray, duals: dict[str, np.ndarray] | None) -> np.ndarray:
-        """The QPs of agents ``rows`` in one compiled call (:func:`policies.condensed_qp.solve_condensed_qps`):
-        steps into ``step``, the largest multiplier into ``lam``, the multipliers into ``duals`` (when kept), as
-        :meth:`_record_qp_solution` does for one Clarabel solution. Returns which of ``rows`` were solved."""
-        W, _ = self.state_weights(probs)
-        w = self.weights
-        kernel = solve_condensed_qps_of if self.workers == 1 else solve_condensed_qps_threaded
-        U, X, sm, sp, sb, y_dyn, y_plus, y_minus, y_beta, biggest, status, _ = kernel(
-            rows, lin["A"], lin["B"], lin["c"], lin["G"], lin["e"], lin["Gb"], lin["eb"], lin["x_target"], W,
-            probs.n_neighbours, probs.n_obstacles, it.U, self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs),
-            self.u_max)
-        ok = status[rows] == CONDENSED_SOLVED
-        done = rows[ok]
-        for name, new in (("U", U), ("X", X), ("s_minus", sm), ("s_plus", sp), ("s_beta", sb)):
-            getattr(step, name)[done] = new[done] - getattr(it, name)[done]  # padded entries stay 0
-        lam[done] = biggest[done]
-        if duals is not None:
-            for name, new in (("dyn", y_dyn), ("plus", y_plus), ("minus", y_minus), ("beta", y_beta)):
-                duals[name][done] = new[done]
-        return ok
-
-    def _record_qp_solution(self, b: int, lay: QPLayout, z: np.ndarray, dual: np.ndarray, it: Iterate, step: Iterate,
-                            duals: dict[str, np.ndarray] | None) -> float:
-        """Agent ``b``'s QP solution ``z`` as the step from ``it`` (into ``step``), its multipliers of the
-        dynamics and the nonlinear inequalities (into ``duals``, when kept); returns their largest magnitude."""
-        U, X, sm, sp, sb = lay.split(z)
-        nv, nw = lay.V, lay.W
-        step.U[b] = U - it.U[b]
-        step.X[b] = X - it.X[b]
-        step.s_minus[b, :, :nv] = sm - it.s_minus[b, :, :nv]
-        step.s_plus[b, :, :nv] = sp - it.s_plus[b, :, :nv]
-        step.s_beta[b, :, :nw] = sb - it.s_beta[b, :, :nw]
-        n_nl = lay.n_eq + lay.n_nonlinear_ineq
-        if duals is not None:
-            hv = self.H * nv
-            duals["dyn"][b] = dual[:lay.n_eq].reshape(self.H, -1)
-            duals["plus"][b, :, :nv] = dual[lay.n_eq:lay.n_eq + hv].reshape(self.H, nv)
-            duals["minus"][b, :, :nv] = dual[lay.n_eq + hv:lay.n_eq + 2 * hv].reshape(self.H, nv)
-            duals["beta"][b, :, :nw] = dual[lay.n_eq + 2 * hv:n_nl].reshape(self.H, nw)
-        return float(np.max(np.abs(dual[:n_nl]), initial=0.0))
 
     def _update_hessians(self, hessians: dict[int, np.ndarray], probs: LocalProblems,
                          previous: tuple[Iterate, dict], current: tuple[Iterate, dict], duals: dict[str, np.ndarray],
@@ -640,15 +567,15 @@ class NLDMPFProblem:
         """sum_i r_i |h_i| + sum_i r_i max(0, g_i) over the rows (28.a-d), per agent (Han-Powell merit)."""
         return _weighted_violation(*self.constraint_residuals(probs, it), penalties, probs.nb_mask.shape[1])
 
-    def initial_penalties(self, probs: LocalProblems, it: Iterate, lin: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def initial_penalties(self, probs: LocalProblems, it: Iterate, lin: Linearisation) -> dict[str, np.ndarray]:
         """Han-Powell merit weights at the start, r_i = ||grad J|| / ||grad c_i|| (as MATLAB's SQP starts them)."""
         g = self.cost_gradient(probs, it)
         grad_norm = np.sqrt(sum(np.sum(x ** 2, axis=(1, 2)) for x in g.arrays()))[:, None, None]
         # rows x_l - f(x_{l-1}, u_l): [I, -df/dx, -df/du]; distance rows: [+-G, -1]; beta rows: [-Gb, -1]
-        dyn = np.sqrt(1.0 + np.sum(lin["A"] ** 2, axis=-1) * (np.arange(self.H) > 0)[None, :, None]
-                      + np.sum(lin["B"] ** 2, axis=-1))
-        dist = np.sqrt(1.0 + np.sum(lin["G"] ** 2, axis=-1))
-        obs = np.sqrt(1.0 + np.sum(lin["Gb"] ** 2, axis=-1))
+        dyn = np.sqrt(1.0 + np.sum(lin.A ** 2, axis=-1) * (np.arange(self.H) > 0)[None, :, None]
+                      + np.sum(lin.B ** 2, axis=-1))
+        dist = np.sqrt(1.0 + np.sum(lin.G ** 2, axis=-1))
+        obs = np.sqrt(1.0 + np.sum(lin.Gb ** 2, axis=-1))
         return {"dyn": grad_norm / dyn, "plus": grad_norm / dist * probs.nb_mask[:, None],
                 "minus": grad_norm / dist * probs.nb_mask[:, None], "beta": grad_norm / obs * probs.beta_mask[:, None]}
 

@@ -17,7 +17,7 @@ from flockenv.dynamics import Unicycle, rollout
 from policies import NLDMPF, NLDMPFConfig
 from policies.condensed_qp import MAX_NEWTON, SOLVED, STATUS, solve_condensed_qps
 from policies.qp import ClarabelQP, QPLayout, build_cvxpy_qp, default_settings, set_cvxpy_parameters
-from policies.sqp import CostWeights, Iterate, LocalProblems, NLDMPFProblem, SQPSettings
+from policies.sqp import CostWeights, Iterate, Linearisation, LocalProblems, NLDMPFProblem, SQPSettings
 from tests.policies.test_nldmpf import H, make_instance, random_iterate
 
 SHAPES = [(3, 2, True), (0, 0, False), (4, 0, False), (0, 1, True), (6, 3, True), (6, 3, False)]
@@ -28,17 +28,17 @@ OUTPUTS = ("U", "X", "s_minus", "s_plus", "s_beta", "y_dyn", "y_plus", "y_minus"
 # ---------------------------------------------------------------- helpers
 
 
-def condensed(problem: NLDMPFProblem, probs: LocalProblems, lin: dict, U_start: np.ndarray,
+def condensed(problem: NLDMPFProblem, probs: LocalProblems, lin: Linearisation, U_start: np.ndarray,
               max_newton: int | None = None, **override) -> dict:
     """solve_condensed_qps on a batch's linearisation, its outputs by name; ``override`` replaces inputs.
 
-    The inputs are passed as fresh, writable C arrays, as :meth:`NLDMPFProblem._solve_batched_qps` passes
+    The inputs are passed as fresh, writable C arrays, as :meth:`policies.qp_backends.BatchedBackend.solve` passes
     them (another signature would compile again). With ``max_newton`` the kernel's Python body runs instead
     (its per-agent solver is the compiled one, with the same signature), for the same reason."""
     W, _ = problem.state_weights(probs)
     w = problem.weights
-    args = {"A": lin["A"], "Bu": lin["B"], "c": lin["c"], "G": lin["G"], "e": lin["e"], "Gb": lin["Gb"],
-            "eb": lin["eb"], "x_target": lin["x_target"], "w_state": W, "n_nb": probs.n_neighbours,
+    args = {"A": lin.A, "Bu": lin.B, "c": lin.c, "G": lin.G, "e": lin.e, "Gb": lin.Gb,
+            "eb": lin.eb, "x_target": lin.x_target, "w_state": W, "n_nb": probs.n_neighbours,
             "n_obs": probs.n_obstacles, "U_start": U_start}
     args.update(override)
     args = {k: np.array(v, order="C") for k, v in args.items()}
@@ -52,7 +52,7 @@ def condensed(problem: NLDMPFProblem, probs: LocalProblems, lin: dict, U_start: 
 _TIGHT: dict = {}  # id(problem) -> (problem, {shape: ClarabelQP}); holding the problem keeps its id unique
 
 
-def tight_clarabel(problem: NLDMPFProblem, lin: dict, b: int, nv: int, nw: int, ref: bool) -> dict:
+def tight_clarabel(problem: NLDMPFProblem, lin: Linearisation, b: int, nv: int, nw: int, ref: bool) -> dict:
     """Agent b's QP by Clarabel to 1e-11 (as test_fast_qp_matches_cvxpy): primal and duals, unpadded, by name."""
     base = problem.qp_for(nv, nw, ref)
     solvers = _TIGHT.setdefault(id(problem), (problem, {}))[1]
@@ -89,17 +89,17 @@ def agent(out: dict, b: int, nv: int, nw: int) -> dict:
     return r
 
 
-def assert_minimal_slacks(ours: dict, lin: dict, nv: int, nw: int, b: int = 0) -> None:
+def assert_minimal_slacks(ours: dict, lin: Linearisation, nv: int, nw: int, b: int = 0) -> None:
     """The slacks are s- = max(0, -Delta), s+ = max(0, Delta), s_b = max(0, -Delta^b) at the solution's X."""
     q = ours["X"][:, None, :2]
-    delta = np.sum(lin["G"][b, :, :nv] * q, axis=-1) + lin["e"][b, :, :nv]
-    delta_b = np.sum(lin["Gb"][b, :, :nw] * q, axis=-1) + lin["eb"][b, :, :nw]
+    delta = np.sum(lin.G[b, :, :nv] * q, axis=-1) + lin.e[b, :, :nv]
+    delta_b = np.sum(lin.Gb[b, :, :nw] * q, axis=-1) + lin.eb[b, :, :nw]
     assert max_diff(ours["s_minus"], np.maximum(-delta, 0.0)) < 1e-12
     assert max_diff(ours["s_plus"], np.maximum(delta, 0.0)) < 1e-12
     assert max_diff(ours["s_beta"], np.maximum(-delta_b, 0.0)) < 1e-12
 
 
-def kkt_violation(problem: NLDMPFProblem, lin: dict, b: int, nv: int, nw: int, ref: bool, ours: dict) -> float:
+def kkt_violation(problem: NLDMPFProblem, lin: Linearisation, b: int, nv: int, nw: int, ref: bool, ours: dict) -> float:
     """How far (z, y) of the kernel is from a KKT point of the QP in z as :class:`ClarabelQP` builds it (its own
     matrices, not the condensation): stationarity P z + q + A'y = 0 with the box multipliers of the right sign
     (the rest of the U-gradient), primal feasibility, y >= 0 and complementarity on the inequality rows;
@@ -473,12 +473,13 @@ def padded_batch(seed: int = 20):
     problem = singles[0][1]
     probs = stack_problems([s[2] for s in singles])
     V, W = probs.nb_mask.shape[1], probs.beta_mask.shape[1]
-    lin = {}
+    parts = {}
     for key in ("A", "B", "c", "x_target"):
-        lin[key] = np.concatenate([s[4][key] for s in singles])
+        parts[key] = np.concatenate([getattr(s[4], key) for s in singles])
     for key, width in (("G", V), ("e", V), ("Gb", W), ("eb", W)):
-        lin[key] = np.concatenate([np.pad(a, ((0, 0), (0, 0), (0, width - a.shape[2]), (0, 0))[:a.ndim])
-                                   for a in (s[4][key] for s in singles)])
+        parts[key] = np.concatenate([np.pad(a, ((0, 0), (0, 0), (0, width - a.shape[2]), (0, 0))[:a.ndim])
+                                     for a in (getattr(s[4], key) for s in singles)])
+    lin = Linearisation(**parts)
     U_start = np.concatenate([s[3].U for s in singles])
     return problem, probs, lin, U_start, shapes, singles
 
@@ -489,9 +490,9 @@ def test_padded_batch_equals_agents_solved_alone():
     nv, nw = probs.n_neighbours, probs.n_obstacles
     for key, counts in (("G", nv), ("e", nv), ("Gb", nw), ("eb", nw)):  # garbage where padded
         for b, k in enumerate(counts):
-            lin[key][b, :, k:] = rng.normal(scale=1e3, size=lin[key][b, :, k:].shape)
-    lin["e"][1, :, :] = np.nan  # agent 1 has no neighbours: a NaN in its padding is never read
-    lin["Gb"][3, :, :] = np.inf
+            getattr(lin, key)[b, :, k:] = rng.normal(scale=1e3, size=getattr(lin, key)[b, :, k:].shape)
+    lin.e[1, :, :] = np.nan  # agent 1 has no neighbours: a NaN in its padding is never read
+    lin.Gb[3, :, :] = np.inf
     batch = condensed(problem, probs, lin, U_start)
     assert np.all(batch["status"] == SOLVED)
     for b, (v, w, _) in enumerate(shapes):
@@ -519,9 +520,9 @@ def test_non_finite_data_fails_only_that_agent(where):
         U_start = U_start.copy()
         U_start[bad, 1, 0] = np.nan
     else:
-        lin = {k: v.copy() for k, v in lin.items()}
+        lin = Linearisation(**{k: v.copy() for k, v in vars(lin).items() if v is not None})
         index = {"A": (bad, 2, 0, 2), "e": (bad, 3, 5), "c": (bad, 0, 3), "x_target": (bad, 4, 1)}[where]
-        lin[where][index] = np.nan if where != "c" else np.inf
+        getattr(lin, where)[index] = np.nan if where != "c" else np.inf
     out = condensed(problem, probs, lin, U_start)
     assert out["status"][bad] == 3 and STATUS[3] == "NonFiniteData"
     assert out["newton"][bad] == 0 and out["biggest"][bad] == 0.0
@@ -577,12 +578,13 @@ def test_compiled_linearise_and_evaluate_match_numpy():
         nb, bm = probs.nb_mask[:, None], probs.beta_mask[:, None]
         ref_lin, ours = numpy_problem.linearise(probs, it), compiled.linearise(probs, it)
         for key in ("A", "B", "c", "x_target"):
-            assert max_diff(ours[key], ref_lin[key]) < 1e-12, key  # O(1-10) numbers, rounding ~1e-15
+            assert max_diff(getattr(ours, key), getattr(ref_lin, key)) < 1e-12, key  # O(1-10), rounding ~1e-15
         for key, mask in (("G", nb[..., None]), ("e", nb), ("Gb", bm[..., None]), ("eb", bm)):
-            assert max_diff(ours[key] * mask, ref_lin[key] * mask) < 1e-12, key
-            assert np.all(ours[key][~np.broadcast_to(mask, ours[key].shape)] == 0), key  # zero where padded
+            mine, theirs = getattr(ours, key), getattr(ref_lin, key)
+            assert max_diff(mine * mask, theirs * mask) < 1e-12, key
+            assert np.all(mine[~np.broadcast_to(mask, mine.shape)] == 0), key  # zero where padded
         # the NumPy path fills the padding (with the padded, zero predictions): the compiled one did run
-        assert np.any(ref_lin["G"][~np.broadcast_to(nb[..., None], ref_lin["G"].shape)] != 0)
+        assert np.any(ref_lin.G[~np.broadcast_to(nb[..., None], ref_lin.G.shape)] != 0)
         for trial in (it, it.axpy(np.full(len(probs.x0), 0.5), it)):
             a, b = numpy_problem.evaluate(probs, trial), compiled.evaluate(probs, trial)
             assert a.shape == b.shape == (3, len(probs.x0))
@@ -609,7 +611,7 @@ def test_qp_solver_is_validated():
 
 def test_batched_qp_failure_falls_back_and_is_counted(monkeypatch):
     """As test_qp_failure_falls_back_and_is_counted, with every batched QP reported unsolved."""
-    from policies import sqp as sqp_module
+    from policies import qp_backends as sqp_module
 
     env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64")
     policy = NLDMPF.from_paper("obstacles", qp_solver="batched")

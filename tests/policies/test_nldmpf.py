@@ -51,8 +51,8 @@ def test_linearisation_matches_finite_differences():
     lin = problem.linearise(probs, it)
     delta, delta_b = problem.deviations(probs, it.X)
     # distances: linearised delta = G . q + e must match delta at q and its derivative
-    assert np.allclose(np.sum(lin["G"][0] * it.X[0, :, None, :2], axis=-1) + lin["e"][0], delta[0])
-    assert np.allclose(np.sum(lin["Gb"][0] * it.X[0, :, None, :2], axis=-1) + lin["eb"][0], delta_b[0])
+    assert np.allclose(np.sum(lin.G[0] * it.X[0, :, None, :2], axis=-1) + lin.e[0], delta[0])
+    assert np.allclose(np.sum(lin.Gb[0] * it.X[0, :, None, :2], axis=-1) + lin.eb[0], delta_b[0])
     h = 1e-6
     for axis in (0, 1):
         Xp, Xm = it.X.copy(), it.X.copy()
@@ -60,13 +60,13 @@ def test_linearisation_matches_finite_differences():
         Xm[..., axis] -= h
         dp, dbp = problem.deviations(probs, Xp)
         dm, dbm = problem.deviations(probs, Xm)
-        assert np.allclose((dp - dm) / (2 * h), lin["G"][..., axis], atol=1e-7)
-        assert np.allclose((dbp - dbm) / (2 * h), lin["Gb"][..., axis], atol=1e-7)
+        assert np.allclose((dp - dm) / (2 * h), lin.G[..., axis], atol=1e-7)
+        assert np.allclose((dbp - dbm) / (2 * h), lin.Gb[..., axis], atol=1e-7)
     # dynamics: the affine model reproduces f at the linearisation point
     prev = np.concatenate([probs.x0[:, None], it.X[:, :-1]], axis=1)
     f = model.step(prev, it.U)
-    affine = np.einsum("bhij,bhj->bhi", lin["A"], prev) + np.einsum("bhij,bhj->bhi", lin["B"], it.U) + lin["c"]
-    affine[:, 0] -= lin["A"][:, 0] @ probs.x0[0]
+    affine = np.einsum("bhij,bhj->bhi", lin.A, prev) + np.einsum("bhij,bhj->bhi", lin.B, it.U) + lin.c
+    affine[:, 0] -= lin.A[:, 0] @ probs.x0[0]
     assert np.allclose(affine, f)
 
 
@@ -368,11 +368,11 @@ def test_han_powell_penalties_start_at_gradient_ratios():
     g = problem.cost_gradient(probs, it)
     norm_f = np.sqrt(sum(np.sum(x ** 2) for x in g.arrays()))
     l, j = 2, 1  # the "+" row of neighbour j at step l: grad (Delta - s+) = (G on q_l, -1 on s+_lj)
-    assert r["plus"][0, l, j] == pytest.approx(norm_f / np.sqrt(1 + np.sum(lin["G"][0, l, j] ** 2)))
+    assert r["plus"][0, l, j] == pytest.approx(norm_f / np.sqrt(1 + np.sum(lin.G[0, l, j] ** 2)))
     a = 3  # the dynamics row x_l[a] - f_a(x_{l-1}, u_l): (1, -df_a/dx, -df_a/du)
     assert r["dyn"][0, l, a] == pytest.approx(
-        norm_f / np.sqrt(1 + np.sum(lin["A"][0, l, a] ** 2) + np.sum(lin["B"][0, l, a] ** 2)))
-    assert r["dyn"][0, 0, a] == pytest.approx(norm_f / np.sqrt(1 + np.sum(lin["B"][0, 0, a] ** 2)))  # x_0 is data
+        norm_f / np.sqrt(1 + np.sum(lin.A[0, l, a] ** 2) + np.sum(lin.B[0, l, a] ** 2)))
+    assert r["dyn"][0, 0, a] == pytest.approx(norm_f / np.sqrt(1 + np.sum(lin.B[0, 0, a] ** 2)))  # x_0 is data
     # the weighted violation is sum r_i max(0, c_i): with all weights 1 it is the l1 violation
     ones = {k: np.ones_like(v) for k, v in r.items()}
     assert problem.weighted_violation(probs, it, ones)[0] == pytest.approx(problem.violation(probs, it)[0][0])
@@ -488,8 +488,8 @@ def test_forward_difference_linearisation_is_close_to_the_exact_one():
     it = random_iterate(problem, probs, np.random.default_rng(14))
     exact, forward = problem.linearise(probs, it), problem.linearise(probs, it, derivatives="forward")
     for key in ("A", "B", "c", "G", "e", "Gb", "eb"):
-        assert np.allclose(forward[key], exact[key], atol=1e-6), key
-    assert not np.array_equal(forward["G"], exact["G"]) and not np.array_equal(forward["B"], exact["B"])
+        assert np.allclose(getattr(forward, key), getattr(exact, key), atol=1e-6), key
+    assert not np.array_equal(forward.G, exact.G) and not np.array_equal(forward.B, exact.B)
     assert np.allclose(forward_difference_step(np.array([0.0, -3.0, 0.5])), np.sqrt(2.0 ** -52) * np.array([1, -3, 1]))
     with pytest.raises(ValueError, match="derivatives"):
         SQPSettings(derivatives="central")
