@@ -100,14 +100,16 @@ def test_jq_is_zero_for_a_perfect_alpha_lattice(rows, cols, d):
 
 @pytest.mark.slow
 def test_soak_nldmpf_10000_steps_on_random_swarms():
-    """10,000 env steps of NLDMPF on random swarms and obstacles: no crash, every QP failure counted."""
+    """10,000 env steps of NLDMPF on random swarms and obstacles: no crash, every QP failure counted; with the batched
+    QP backend (issue 24: no QP failure in such a soak; the Clarabel path's own soak took 93 s of the suite, and the
+    Clarabel backend runs in the reproduction and reference tests)."""
     rng = np.random.default_rng(2026)
     steps = failures = fallbacks = 0
     while steps < 10_000:
         n = int(rng.integers(2, 7))
         kwargs = random_scenario(rng, n, int(rng.integers(0, 5)), bool(rng.integers(2)))
         env = flockenv.parallel_env(obs_mode="local", dtype="float64", max_steps=250, **kwargs)
-        policy = NLDMPF.from_paper("obstacles")
+        policy = NLDMPF.from_paper("obstacles", qp_solver="batched")
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
         policy.reset(env)
         while env.agents:
@@ -122,6 +124,7 @@ def test_soak_nldmpf_10000_steps_on_random_swarms():
         assert s["fallbacks"] <= s["qp_failures"]
         assert np.all(np.isfinite(env.state()))
     print(f"soak: {steps} steps, {failures} QP failures, {fallbacks} fallbacks")
+    assert failures == 0 and fallbacks == 0
 
 
 ROLLOUT = textwrap.dedent("""

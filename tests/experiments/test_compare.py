@@ -11,9 +11,8 @@ from experiments import compare, sqp_iterations
 
 
 def test_compare_quick_writes_every_file(tmp_path):
-    assert [r["policy"] for r in json.loads((compare.main(["--quick", "--out", str(tmp_path / "default"),
-                                                          "--no-progress"]) / "summary.json").read_text())] \
-        == ["nldmpf", "olfati-saber"]  # the original's solver only with --solver both (issue 24)
+    args = compare.parse_args([])  # the original's solver only with --solver both (issue 24)
+    assert compare.expand_specs(args.policies, args.solver) == ["nldmpf", "olfati-saber"]
     out = compare.main(["--quick", "--solver", "both", "--out", str(tmp_path / "cmp"), "--no-progress"])
     rows = json.loads((out / "summary.json").read_text())
     assert [r["policy"] for r in rows] == ["nldmpf", "nldmpf-original", "olfati-saber"]

@@ -15,9 +15,9 @@ from policies.learned import RandomPolicy, ZeroPolicy  # noqa: E402
 from policies.student import load_student  # noqa: E402
 
 SMALL = ["--scenario", "free_flocking", "--rounds", "4", "--episodes", "12", "--duration", "30", "--agents", "6", "10",
-         "--gradient-steps", "1500", "--batch-size", "1024", "--no-progress"]
-"""A small distillation: 4 rounds (behaviour cloning, 3 DAgger rounds) of 12 free-flocking episodes of 30 s
-(about 3 minutes on 2 cores; with 8 episodes a round the student still collided now and then)."""
+         "--gradient-steps", "1500", "--batch-size", "1024", "--qp-solver", "batched", "--no-progress"]
+"""A small distillation: 4 rounds (behaviour cloning, 3 DAgger rounds) of 12 free-flocking episodes of 30 s, the
+expert's QPs batched (about 2 minutes on 2 cores; with 8 episodes a round the student still collided now and then)."""
 
 
 def evaluate(policy, seeds, duration=30.0):
