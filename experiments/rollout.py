@@ -43,11 +43,14 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
     (:func:`flockenv.metrics.collision_counts` with ``safety_radius``: ``collisions``, ``obstacle_entries``).
 
     The policy's per-agent diagnostics (``policy.info``, e.g. QP failures) are merged
-    into the step's infos under ``"controller"`` and their counts summed in the record.
+    into the step's infos under ``"controller"`` and their counts summed in the record. On an unwrapped env
+    the policy reads the observations as columns (``act_batch(env.observation_columns(), env.agents)``: the
+    same numbers as ``act(observations)``, without splitting and re-stacking them per agent).
     """
     observations, infos = env.reset(seed=seed, options=options)
     policy.reset(env)
     base = getattr(env, "unwrapped", env)
+    columns = env is base and hasattr(base, "observation_columns") and hasattr(policy, "act_batch")
     act_times = []
     total_reward = 0.0
     counts: dict[str, int] = {}
@@ -56,7 +59,11 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
               unit="step", leave=False) as bar:
         while env.agents:
             t0 = time.perf_counter()
-            actions = policy.act(observations)
+            if columns:
+                agents = list(env.agents)
+                actions = dict(zip(agents, policy.act_batch(base.observation_columns(), agents), strict=True))
+            else:
+                actions = policy.act(observations)
             act_times.append(time.perf_counter() - t0)
             observations, rewards, _, _, infos = env.step(actions)
             total_reward += float(sum(rewards.values()))

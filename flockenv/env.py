@@ -331,6 +331,14 @@ class FlockingEnv(ParallelEnv, EzPickle):
         values = self._core.stats.summary_one(self._core.steps.item(), self._j_q())
         return metrics.EpisodeSummary(*values, transient_skip=self.transient_skip)
 
+    def observation_columns(self) -> Any:
+        """This step's observations as columns, row r for ``env.agents[r]``: an (N, D) array (``obs_mode="flat"``)
+        or a dict of (N, ...) arrays ("local"), the very arrays :meth:`step` splits into each agent's observation
+        (a policy's ``act_batch(env.observation_columns(), env.agents)`` skips the split and the re-stacking).
+        Read-only, valid until the next step."""
+        self._check_reset("observation_columns")
+        return self._core.observations
+
     def flat_observations(self, max_neighbours: int = 6, max_obstacles: int = 2) -> dict[str, np.ndarray]:
         """The flat observation (``obs_mode="flat"``'s layout with these slots) of every live agent in the current
         state, whatever this env's ``obs_mode``: e.g. a student's input beside the local observation its NLDMPF

@@ -2,7 +2,10 @@
 
 A policy is bound to an env with ``reset(env)`` (agent ids, dt, dynamics model,
 scenario; clears its memory) and maps one step's observations to one action per live
-agent with ``act(observations)``. Controllers read only the observations an agent of
+agent with ``act(observations)`` (PettingZoo's dicts), or to an (N, m) array with
+``act_batch(columns, agents)`` from the observations as columns (every agent's rows of one array
+per key, :meth:`flockenv.env.FlockingEnv.observation_columns`). A policy implements
+``act_batch``; ``act`` is written once, here, on top of it. Controllers read only the observations an agent of
 Algorithm 1 could sense (``obs_mode="local"``) plus what their ``Network`` delivers.
 """
 
@@ -79,9 +82,32 @@ class FlockingPolicy(ABC):
         self.scenario = base.scenario
         self.info = {}
 
-    @abstractmethod
     def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
-        """One action per agent in ``observations``."""
+        """One action per agent in ``observations`` (:meth:`act_batch` on their rows, stacked)."""
+        self._check_bound()
+        agents = list(observations)
+        if not agents:
+            return {}
+        unknown = [a for a in agents if a not in self.index]
+        if unknown:
+            raise ValueError(f"observations for unknown agent(s) {unknown}")
+        u = self.act_batch(stack_observations([observations[a] for a in agents]), agents)
+        return {a: u[r] for r, a in enumerate(agents)}
+
+    @abstractmethod
+    def act_batch(self, observations: Any, agents: list[str] | None = None) -> np.ndarray:
+        """The inputs (N, m) of the agents ``agents`` (default: every agent of the env, in order) from their
+        observations as columns: an (N, D) array (``obs_mode="flat"``) or a dict of (N, ...) arrays ("local")."""
+
+    def _rows(self, agents: list[str] | None, n: int) -> list[str]:
+        """The agents of ``n`` rows of observations (every agent of the env by default), checked."""
+        agents = list(self.agents) if agents is None else list(agents)
+        if len(agents) != n:
+            raise ValueError(f"{n} rows of observations for {len(agents)} agents")
+        unknown = [a for a in agents if a not in self.index]
+        if unknown:
+            raise ValueError(f"observations for unknown agent(s) {unknown}")
+        return agents
 
     def stats(self) -> dict[str, Any]:
         """Counters accumulated since ``reset`` (e.g. solver failures)."""
@@ -90,3 +116,10 @@ class FlockingPolicy(ABC):
     def _check_bound(self) -> None:
         if self.model is None:
             raise RuntimeError(f"{type(self).__name__}.act() called before reset(env)")
+
+
+def stack_observations(observations: list[Any]) -> Any:
+    """Per-agent observations as columns: flat ones as one (N, D) array, local ones (dicts) as a dict of arrays."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+    return np.stack([np.asarray(o) for o in observations])

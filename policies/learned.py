@@ -143,18 +143,14 @@ class SB3Policy(FlockingPolicy):
         out = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
         return np.clip(out, -self.clip_obs, self.clip_obs).astype(np.float32)
 
-    def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
+    def _check_bound(self) -> None:
         if not self.agents:
             raise RuntimeError(f"{type(self).__name__}.act() called before reset(env)")
-        agents = list(observations)
-        if not agents:
-            return {}
-        batch = np.stack([np.asarray(observations[a], dtype=np.float32) for a in agents])
-        return dict(zip(agents, self.act_batch(batch), strict=True))
 
-    def act_batch(self, observations: np.ndarray) -> np.ndarray:
-        """The deterministic inputs (M, m) for M flat observations (M, D) (no env needed: e.g. a DAgger
-        student acting on ``FlockingEnv.flat_observations()``)."""
+    def act_batch(self, observations: np.ndarray, agents: list[str] | None = None) -> np.ndarray:
+        """The deterministic inputs (M, m) for M flat observations (M, D), as float32 (no env needed: e.g. a
+        DAgger student acting on ``FlockingEnv.flat_observations()``; ``agents`` is not read)."""
+        observations = np.asarray(observations, dtype=np.float32)
         with _torch_threads(1 if len(observations) < ONE_THREAD_BELOW else None):
             actions, _ = self.sb3_model.predict(self.normalize(observations), deterministic=True)
         return np.clip(np.asarray(actions, dtype=np.float64).reshape(len(observations), -1), self.low, self.high)
@@ -203,10 +199,9 @@ class ZeroPolicy(FlockingPolicy):
     obs_mode = "flat"
     name = "zero"
 
-    def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
+    def act_batch(self, observations: np.ndarray, agents: list[str] | None = None) -> np.ndarray:
         self._check_bound()
-        m = self.model.input_dim
-        return {a: np.zeros(m) for a in observations}
+        return np.zeros((len(observations), self.model.input_dim))
 
 
 class RandomPolicy(FlockingPolicy):
@@ -219,7 +214,8 @@ class RandomPolicy(FlockingPolicy):
         super().__init__()
         self.rng = np.random.default_rng(seed)
 
-    def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
+    def act_batch(self, observations: np.ndarray, agents: list[str] | None = None) -> np.ndarray:
         self._check_bound()
         u_max = np.broadcast_to(np.asarray(self.scenario.u_max, dtype=float), (self.model.input_dim,))
-        return {a: self.rng.uniform(-u_max, u_max) for a in observations}
+        return np.stack([self.rng.uniform(-u_max, u_max) for _ in range(len(observations))]) \
+            if len(observations) else np.zeros((0, self.model.input_dim))

@@ -194,21 +194,18 @@ class NLDMPF(FlockingPolicy):
         s["qp_solver"] = self.config.qp_solver
         return s
 
-    def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
-        """u*_{i,k|k} of every agent in ``observations`` (Algorithm 1, lines 2-11), committing its plan U*_{i,k}.
+    def act_batch(self, observations: dict[str, np.ndarray], agents: list[str] | None = None) -> np.ndarray:
+        """u*_{i,k|k} (N, m) of the agents ``agents`` (Algorithm 1, lines 2-11) from their local observations as
+        columns, committing their plans U*_{i,k}.
 
         Nothing of the plan's first input is used again (the warm start and the plans neighbours receive are
         shifted, eq. 4), so the controller's next step depends on the state reached, not on which input was
         applied: a DAgger student may drive while NLDMPF labels every step (``experiments.distill``)."""
         self._check_bound()
         start = time.perf_counter()
-        agents = list(observations)
-        unknown = [a for a in agents if a not in self.index]
-        if unknown:
-            raise ValueError(f"observations for unknown agent(s) {unknown}")
+        agents = self._rows(agents, len(observations["state"]))
         idx = np.array([self.index[a] for a in agents], dtype=np.int64)
-        obs = [observations[a] for a in agents]
-        states = np.stack([o["state"] for o in obs]).astype(float)
+        states = np.asarray(observations["state"]).astype(float)
         if not np.all(np.isfinite(states)):
             bad = [agents[i] for i in np.flatnonzero(~np.all(np.isfinite(states), axis=1))]
             raise ValueError(f"non-finite state in the observation of {bad}")
@@ -216,7 +213,7 @@ class NLDMPF(FlockingPolicy):
         self._sent_plans[self.k] = self.plans.copy()
         receivers, senders, sent = self.network.deliver(idx, self.model.position(states), self.k)
         self.received.update(idx[receivers], senders, sent)
-        probs = self._local_problems(idx, obs, states)
+        probs = self._local_problems(idx, observations, states)
         # warm start: own previous plan shifted by one step, zero appended
         U_ws = _shift(self.plans[idx])
         start_it = self.problem.warm_start(probs, U_ws, self.config.sqp.slack_start)
@@ -238,19 +235,18 @@ class NLDMPF(FlockingPolicy):
         self.info = {a: {"sqp_iterations": int(result.iterations[r]), "qp_failures": int(result.qp_failures[r]),
                          "fallback": bool(result.failed[r]), "converged": bool(result.converged[r])}
                      for r, a in enumerate(agents)}
-        return {a: U[r, 0].copy() for r, a in enumerate(agents)}  # line 11: apply u*_k
+        return U[:, 0].copy()  # line 11: apply u*_k
 
-    def _local_problems(self, idx: np.ndarray, obs: list[dict], states: np.ndarray) -> LocalProblems:
-        """Each agent's NLP data from its own observation and the messages received (eqs. 4-5, 17-18, 21-23)."""
+    def _local_problems(self, idx: np.ndarray, obs: dict[str, np.ndarray], states: np.ndarray) -> LocalProblems:
+        """Each agent's NLP data from its own observation (columns) and the messages received (eqs. 4-5, 17-18,
+        21-23)."""
         H, n, m = self.config.horizon, self.model.state_dim, self.model.input_dim
         B = len(idx)
-        nb_ids, nb_mask, sensed = _compact([o["neighbour_ids"] for o in obs], [o["neighbour_mask"] for o in obs],
-                                           [o["neighbour_states"] for o in obs])
+        nb_ids, nb_mask, sensed = _compact(obs["neighbour_ids"], obs["neighbour_mask"], obs["neighbour_states"])
         if not neighbours_known(self.config.startup, self.k):  # the original start-up: controllers run before
             nb_ids, nb_mask, sensed = nb_ids[:, :0], nb_mask[:, :0], sensed[:, :0]  # the first messages arrive
         V = nb_ids.shape[1]
-        _, beta_mask, beta = _compact([o["beta_points"][:, 0] for o in obs], [o["beta_mask"] for o in obs],
-                                      [o["beta_points"] for o in obs])
+        _, beta_mask, beta = _compact(obs["beta_points"][..., 0], obs["beta_mask"], obs["beta_points"])
         beta = np.where(beta_mask[..., None], beta, 0.0)
         rows, cols = np.nonzero(nb_mask)
         senders = nb_ids[rows, cols].astype(np.int64)
@@ -271,10 +267,10 @@ class NLDMPF(FlockingPolicy):
         self.received.forget_before(oldest)
         # eq. 5: simulate the shifted plans from the neighbours' states
         nb_pred = rollout(self.model, nb_x0, nb_plan) if V else np.zeros((B, 0, H, n))
-        has_ref = np.array([bool(o["target_mask"][0]) for o in obs])
+        has_ref = np.asarray(obs["target_mask"]).reshape(B, -1)[:, 0].astype(bool)
         x_ref = np.zeros((B, n))
         if has_ref.any():
-            targets = np.stack([o["target"] for o in obs])
+            targets = np.asarray(obs["target"])
             q = self.model.position(states)
             x_ref[:, :2] = np.where(has_ref[:, None], lookahead_reference(q, targets, self.d_l), 0.0)  # eq. 17
         # the NLP is translation invariant: centre each agent's coordinates on its own position so that
@@ -288,10 +284,9 @@ class NLDMPF(FlockingPolicy):
         return LocalProblems(x0, nb_pred, nb_mask, beta, beta_mask, x_ref, has_ref)
 
 
-def _compact(ids: list[np.ndarray], masks: list[np.ndarray], values: list[np.ndarray]
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _compact(ids: np.ndarray, masks: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per row the valid entries first, in their order, cut to the largest count: (ids, mask, values)."""
-    ids, masks, values = np.stack(ids), np.stack(masks).astype(bool), np.stack(values)
+    ids, masks, values = np.asarray(ids), np.asarray(masks).astype(bool), np.asarray(values)
     width = int(masks.sum(axis=1).max(initial=0))
     order = np.argsort(~masks, axis=1, kind="stable")[:, :width]
     take = np.take_along_axis

@@ -341,12 +341,12 @@ class OlfatiSaber(FlockingPolicy):
         if self.network is not None:
             self.network.reset(sc.r_c, np.random.default_rng(self.seed))
 
-    def _received_states(self, names: list[str], obs: list[dict], x: np.ndarray, nb_x: np.ndarray,
+    def _received_states(self, names: list[str], obs: dict[str, np.ndarray], x: np.ndarray, nb_x: np.ndarray,
                          nb_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Neighbour states as delivered by the network this step: lost ones are dropped, late ones stale."""
         messages = [Message(self.index[a], self.k, x[r].copy()) for r, a in enumerate(names)]
         inboxes = self.network.exchange(messages, x[:, :2], self.k)
-        ids = np.stack([o["neighbour_ids"] for o in obs])
+        ids = np.asarray(obs["neighbour_ids"])
         nb_x, nb_mask = nb_x.copy(), nb_mask.copy()
         for r, c in zip(*np.nonzero(nb_mask), strict=True):
             msg = inboxes[r].get(int(ids[r, c]))
@@ -363,27 +363,25 @@ class OlfatiSaber(FlockingPolicy):
             return handle_point(x, L), handle_velocity(x, L)
         return x[..., 0:2], x[..., 2:4]
 
-    def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
+    def act_batch(self, observations: dict[str, np.ndarray], agents: list[str] | None = None) -> np.ndarray:
+        """The saturated inputs (N, m) of the agents ``agents`` from their local observations as columns."""
         self._check_bound()
-        names = list(observations)
-        if not names:
-            return {}
-        obs = [observations[a] for a in names]
-        x = np.stack([o["state"] for o in obs])  # (N, n)
-        nb_x = np.stack([o["neighbour_states"] for o in obs])  # (N, K, n)
-        nb_mask = np.stack([o["neighbour_mask"] for o in obs]).astype(bool)  # (N, K)
-        beta_pts = np.stack([o["beta_points"] for o in obs])  # (N, K_o, 2)
-        beta_mask = np.stack([o["beta_mask"] for o in obs]).astype(bool)  # (N, K_o)
-        target = np.stack([o["target"] for o in obs])  # (N, 2)
-        has_target = np.stack([o["target_mask"] for o in obs]).reshape(len(obs), -1)[:, 0].astype(bool)
+        obs = observations
+        names = self._rows(agents, len(obs["state"]))
+        x = np.asarray(obs["state"])  # (N, n)
+        nb_x = np.asarray(obs["neighbour_states"])  # (N, K, n)
+        nb_mask = np.asarray(obs["neighbour_mask"]).astype(bool)  # (N, K)
+        beta_pts = np.asarray(obs["beta_points"])  # (N, K_o, 2)
+        beta_mask = np.asarray(obs["beta_mask"]).astype(bool)  # (N, K_o)
+        target = np.asarray(obs["target"])  # (N, 2)
+        has_target = np.asarray(obs["target_mask"]).reshape(len(x), -1)[:, 0].astype(bool)
         if self.network is not None:
             nb_x, nb_mask = self._received_states(names, obs, x, nb_x, nb_mask)
         if not neighbours_known(self.config.startup, self.k):  # the original start-up: no messages yet
             nb_mask = np.zeros_like(nb_mask)
         self.k += 1
         accel = self.flocking_acceleration(x, nb_x, nb_mask, beta_pts, beta_mask, target, has_target)
-        u = self.input_from_acceleration(x, accel)
-        return {a: u[i] for i, a in enumerate(names)}
+        return self.input_from_acceleration(x, accel)
 
     def flocking_acceleration(self, x: np.ndarray, nb_x: np.ndarray, nb_mask: np.ndarray, beta_pts: np.ndarray,
                               beta_mask: np.ndarray, target: np.ndarray, has_target: np.ndarray) -> np.ndarray:
