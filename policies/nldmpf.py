@@ -84,7 +84,7 @@ class NLDMPFConfig:
     qp_solver: str = "clarabel"
     """How each SQP iteration's QPs are solved (:data:`policies.sqp.QP_SOLVERS`): "clarabel" (the QP of
     :func:`policies.qp.build_cvxpy_qp`, one persistent Clarabel solver per shape, agent by agent) or
-    "batched" (every agent's QP condensed to its inputs and solved exactly in one compiled call, about 5x
+    "batched" (every agent's QP condensed to its inputs and solved exactly in one compiled call, 7-10x
     faster end to end; the exact solver only: ``sqp.hessian="cost"``)."""
     workers: int = 1
     """Threads over which the batched backend's compiled kernels (linearisation, QPs, merit values) spread the
