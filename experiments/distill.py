@@ -55,6 +55,7 @@ from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, r
 from flockenv import metrics
 from flockenv.dynamics import Unicycle, make_dynamics
 from flockenv.observations import NEIGHBOUR_FEATURES, observation_size
+from flockenv.scenarios import scaled_start_box
 from policies.nldmpf import backend_for
 from policies.student import (
     CRITIC_PREFIXES,
@@ -180,10 +181,7 @@ class DistillConfig:
             n = base.n_agents if paper else int(rng.integers(self.agents[0], self.agents[1] + 1))
             options: dict[str, Any] = dict(self.extra_scenario)
             if not paper:
-                low, high = np.asarray(base.init_low, float), np.asarray(base.init_high, float)
-                centre, half = (low + high) / 2, (high - low) / 2 * math.sqrt(n / base.n_agents)
-                options.update(n_agents=n, init_low=(centre - half).tolist(), init_high=(centre + half).tolist(),
-                               min_separation=self.min_separation)
+                options.update(**scaled_start_box(base, n), min_separation=self.min_separation)
                 if base.obstacles and self.obstacle_jitter > 0 and e % 2 == 1:
                     shift = rng.uniform(-self.obstacle_jitter, self.obstacle_jitter, (len(base.obstacles), 2))
                     rows = np.asarray(base.obstacles, float)

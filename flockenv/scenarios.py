@@ -11,6 +11,7 @@ or ``"random"``, drawn as Sec. 4 says from a seeded ``numpy.random.Generator``.
 from __future__ import annotations
 
 import json
+import math
 import numbers
 from dataclasses import dataclass, fields, replace
 from functools import cache
@@ -191,6 +192,14 @@ def make_scenario(scenario: str | Scenario, **overrides: object) -> Scenario:
 def _load_paper_states(filename: str) -> np.ndarray:
     text = resources.files("flockenv").joinpath("data", filename).read_text()
     return np.asarray(json.loads(text)["states"], dtype=float)
+
+
+def scaled_start_box(scenario: Scenario, n_agents: int) -> dict[str, object]:
+    """Scenario options of ``n_agents`` robots at ``scenario``'s density: its random start box grown (or shrunk)
+    about its centre by sqrt(n_agents / scenario.n_agents) per side."""
+    low, high = np.asarray(scenario.init_low, float), np.asarray(scenario.init_high, float)
+    centre, half = (low + high) / 2, (high - low) / 2 * math.sqrt(n_agents / scenario.n_agents)
+    return {"n_agents": n_agents, "init_low": (centre - half).tolist(), "init_high": (centre + half).tolist()}
 
 
 def paper_initial_states(scenario: Scenario) -> np.ndarray:

@@ -88,9 +88,7 @@ class FlockingPolicy(ABC):
         agents = list(observations)
         if not agents:
             return {}
-        unknown = [a for a in agents if a not in self.index]
-        if unknown:
-            raise ValueError(f"observations for unknown agent(s) {unknown}")
+        self._rows(agents, len(agents))  # unknown agents named before anything is stacked
         u = self.act_batch(stack_observations([observations[a] for a in agents]), agents)
         return {a: u[r] for r, a in enumerate(agents)}
 

@@ -151,6 +151,7 @@ class Linearisation:
 
 HESSIANS = ("cost", "lagrangian", "bfgs")
 
+
 @dataclass(frozen=True)
 class SQPSettings:
     """How the SQP of Algorithm 1, lines 5-9, is run."""
@@ -246,7 +247,7 @@ class NLDMPFProblem:
         self._clarabel = self.backend if isinstance(self.backend, ClarabelBackend) else ClarabelBackend()
         self.workers = int(workers)
         """Threads of the batched backend's compiled kernels (every agent's arithmetic the same on any thread)."""
-        self.qp_solver = qp_solver
+        self.qp_solver = self.backend.name
         """:data:`QP_SOLVERS`: Clarabel agent by agent, or every agent's condensed QP in one compiled call."""
         self.model = model
         self.H = int(horizon)

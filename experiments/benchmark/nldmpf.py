@@ -133,10 +133,9 @@ def bench_nldmpf(args: argparse.Namespace) -> dict[str, Any]:
                 row, cap = time_nldmpf(n_sqp, args.nldmpf_steps, capture_every=capture, solver=solver,
                                        qp_solver=qp_solver)
                 captured += cap
-                base = next((r for r in rows if r["solver"] == solver and r["n_sqp"] == n_sqp
-                             and r["qp_solver"] == "clarabel"), None)
-                for key in ("mean_ms_per_agent_step", "transient_ms_per_agent_step"):  # side by side, same run
-                    row[f"{key}_vs_clarabel"] = base[key] / row[key] if base is not None else float("nan")
+                _add_ratios_to_clarabel(row, rows, ("solver", "n_sqp"),
+                                        {"mean_ms_per_agent_step": "mean_ms_per_agent_step_vs_clarabel",
+                                         "transient_ms_per_agent_step": "transient_ms_per_agent_step_vs_clarabel"})
                 rows.append(row)
                 print(f"  {solver} N_SQP={n_sqp} QPs by {qp_solver}: {row['mean_ms_per_agent_step']:.2f} ms per "
                       f"agent-step", file=sys.stderr, flush=True)
@@ -166,16 +165,21 @@ def bench_nldmpf(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def _add_ratios_to_clarabel(row: dict[str, Any], rows: list[dict[str, Any]], same: tuple[str, ...],
+                            ratios: dict[str, str]) -> None:
+    """``row[name] = clarabel[key] / row[key]`` for each ``key: name`` of ``ratios``, against the Clarabel row of
+    ``rows`` timed in the same run with the same ``same`` fields (NaN where there is none)."""
+    base = next((r for r in rows if r["qp_solver"] == "clarabel" and all(r[k] == row[k] for k in same)), None)
+    for key, name in ratios.items():
+        row[name] = base[key] / row[key] if base is not None else float("nan")
+
+
 def scaled_swarm_options(n: int, scenario: str = "obstacles") -> dict[str, Any]:
-    """Scenario options of ``n`` robots at the paper's density: the random start's box grown with sqrt(n / N)."""
-    import math
-
+    """Scenario options of ``n`` robots at the paper's density (:func:`flockenv.scenarios.scaled_start_box`)."""
     import flockenv
+    from flockenv.scenarios import scaled_start_box
 
-    base = flockenv.make_scenario(scenario)
-    low, high = np.asarray(base.init_low, float), np.asarray(base.init_high, float)
-    centre, half = (low + high) / 2, (high - low) / 2 * math.sqrt(n / base.n_agents)
-    return {"n_agents": n, "init_low": (centre - half).tolist(), "init_high": (centre + half).tolist()}
+    return scaled_start_box(flockenv.make_scenario(scenario), n)
 
 
 def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0, workers: int = 1) -> dict[str, Any]:
@@ -212,9 +216,7 @@ def bench_nldmpf_scale(args: argparse.Namespace) -> dict[str, Any]:
         for qp_solver in dict.fromkeys(args.qp_solver):
             for workers in dict.fromkeys(args.nldmpf_workers if qp_solver == "batched" else [1]):
                 row = time_nldmpf_swarm(n, args.nldmpf_scale_steps, qp_solver, workers=workers)
-                base = next((r for r in rows if r["n_agents"] == n and r["qp_solver"] == "clarabel"), None)
-                row["vs_clarabel"] = (base["mean_ms_per_control_step"] / row["mean_ms_per_control_step"]
-                                      if base is not None else float("nan"))
+                _add_ratios_to_clarabel(row, rows, ("n_agents",), {"mean_ms_per_control_step": "vs_clarabel"})
                 rows.append(row)
                 print(f"  N={n:5d} QPs by {qp_solver}, {workers} worker(s): {row['mean_ms_per_control_step']:.1f} ms "
                       f"per control step (max {row['max_ms_per_control_step']:.1f})", file=sys.stderr, flush=True)
