@@ -8,7 +8,9 @@ robots, compiled at their first call (about 5 s once; ``cache=True`` keeps the m
 They are private: :mod:`flockenv.neighbours`, :mod:`flockenv.observations`, :mod:`flockenv.rewards`,
 :mod:`flockenv.metrics` and :mod:`flockenv.core` call them, with their arrays bundled in NamedTuples
 (:class:`Sensing`, :class:`World`, :class:`Graph`, :class:`StepOutcome`, :class:`RewardWeights`). The
-dynamics (eq. 30) stay in :mod:`flockenv.dynamics`, shared with the controllers.
+dynamics (eq. 30) are written in :mod:`flockenv.dynamics`, shared with the controllers; the loops here
+(:func:`unicycle_step`, :func:`double_integrator_step`) are their twins for the env's (M, n) rows, and
+:func:`actuate` is the core's saturation (eq. 16) with its counters.
 
 Every value is computed with the same operations in the same order as the numpy formulas of
 :mod:`flockenv.geometry` (bit for bit: ``tests/flockenv/test_kernels.py`` checks it), so the
@@ -28,6 +30,103 @@ import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True)
 _inline = numba.njit(cache=True, nogil=True, inline="always")  # helpers of the kernels, inlined into them
+
+
+@_jit
+def actuate(u: np.ndarray, low: np.ndarray, high: np.ndarray, saturation_count: np.ndarray, u_sq_sum: np.ndarray):
+    """The applied inputs ``min(max(u, low), high)`` (M, m) (the bounds of eq. 16) and which rows saturated (M,);
+    adds 1 to ``saturation_count`` of those rows and each applied row's ``sum(u**2)`` to ``u_sq_sum`` (the RMS
+    input's running sum, as :meth:`flockenv.metrics.RunningSummary.add_inputs`), in place."""
+    M, m = u.shape
+    applied = np.empty((M, m))
+    saturated = np.zeros(M, dtype=np.bool_)
+    for r in range(M):
+        sq = 0.0
+        for c in range(m):
+            value = min(max(u[r, c], low[c]), high[c])
+            applied[r, c] = value
+            if value != u[r, c]:
+                saturated[r] = True
+            if c == 0:
+                sq = value * value
+            else:
+                sq += value * value
+        u_sq_sum[r] += sq
+        if saturated[r]:
+            saturation_count[r] += 1
+    return applied, saturated
+
+
+@_jit
+def unicycle_step(x: np.ndarray, u: np.ndarray, dt: float, mass: float, inertia: float) -> np.ndarray:
+    """:meth:`flockenv.dynamics.Unicycle.step` (eq. 30, forward Euler) of rows ``x`` (M, 5), ``u`` (M, 2)."""
+    out = np.empty_like(x)
+    for r in range(x.shape[0]):
+        psi, v, omega = x[r, 2], x[r, 3], x[r, 4]
+        out[r, 0] = x[r, 0] + dt * np.cos(psi) * v
+        out[r, 1] = x[r, 1] + dt * np.sin(psi) * v
+        out[r, 2] = psi + dt * omega
+        out[r, 3] = v + dt * u[r, 0] / mass
+        out[r, 4] = omega + dt * u[r, 1] / inertia
+    return out
+
+
+@_jit
+def unicycle_frame(x: np.ndarray):
+    """The world-frame velocity (M, 2) of :meth:`flockenv.dynamics.Unicycle.velocity` and the cosine and sine (M,)
+    of the heading of rows ``x`` (M, 5): what a flat observation needs of the own state, one cos and sin a row."""
+    M = x.shape[0]
+    velocity, cos, sin = np.empty((M, 2)), np.empty(M), np.empty(M)
+    for r in range(M):
+        c, s = np.cos(x[r, 2]), np.sin(x[r, 2])
+        cos[r], sin[r] = c, s
+        velocity[r, 0], velocity[r, 1] = c * x[r, 3], s * x[r, 3]
+    return velocity, cos, sin
+
+
+@_jit
+def finite_rows(values: np.ndarray):
+    """``values`` (M, m) as a new float64 array and whether every entry is finite (NaN and inf are not)."""
+    out = np.empty(values.shape)
+    finite = True
+    for r in range(values.shape[0]):
+        for c in range(values.shape[1]):
+            v = float(values[r, c])
+            out[r, c] = v
+            if not np.isfinite(v):
+                finite = False
+    return out, finite
+
+
+@_jit
+def smallest(values: np.ndarray) -> float:
+    """The smallest entry of ``values`` (any shape), inf when it is empty (as ``np.min``, NaN aside)."""
+    out = np.inf
+    for v in values.flat:
+        if v < out:
+            out = v
+    return out
+
+
+@_jit
+def centroid(q: np.ndarray):
+    """The mean (x, y) of the positions ``q`` (M, 2), summed row by row as ``np.add.reduce(q, axis=0) / M``."""
+    sx, sy = q[0, 0], q[0, 1]
+    for r in range(1, q.shape[0]):
+        sx += q[r, 0]
+        sy += q[r, 1]
+    return sx / q.shape[0], sy / q.shape[0]
+
+
+@_jit
+def double_integrator_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """:meth:`flockenv.dynamics.DoubleIntegrator.step` (forward Euler) of rows ``x`` (M, 4), ``u`` (M, 2)."""
+    out = np.empty_like(x)
+    for r in range(x.shape[0]):
+        for c in range(2):
+            out[r, c] = x[r, c] + dt * x[r, c + 2]
+            out[r, c + 2] = x[r, c + 2] + dt * u[r, c]
+    return out
 
 
 @_jit

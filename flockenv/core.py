@@ -82,6 +82,7 @@ class SwarmCore:
         self._u_low = -self.u_max
         self.noise = SensorNoise(settings.position_noise, settings.state_noise)
         self._actuator_noisy = settings.actuator_noise > 0
+        self._step_rows = getattr(self.model, "step_rows", self.model.step)  # the compiled twin, where a model has one
         self._world = observation_world(sc, settings.max_obstacles)
         self._reward_weights = reward_weights(settings.reward, sc)
         per_block = max(1, int(block_rows) // N)  # swarms per block
@@ -152,18 +153,18 @@ class SwarmCore:
         if self._actuator_noisy:  # the actuator adds noise, then saturates
             u_applied = np.clip(u + self._actuator_noise(u.shape[1]), -self.u_max, self.u_max)
             saturated = np.any(np.abs(u) > self.u_max, axis=1)
-        else:
-            u_applied = np.minimum(np.maximum(u, self._u_low), self.u_max)  # saturation (np.clip, fewer calls)
-            saturated = (u_applied != u).any(axis=1)
+            self.saturation_count += saturated
+            self.stats.add_inputs(u_applied)
+        else:  # saturation (eq. 16), its count and the RMS input's running sum in one compiled loop
+            u_applied, saturated = _kernels.actuate(u, self._u_low, self.u_max, self.saturation_count,
+                                                    self.stats.u_sq_sum)
         self.applied_inputs = u_applied
-        self.saturation_count += saturated
         if self.n_swarms == 1:
             self.steps[0] += 1  # (a tenth of the cost of the ufunc on one element)
         else:
             self.steps += 1
-        self.stats.add_inputs(u_applied)
         if len(self.blocks) == 1:
-            self.x = self.model.step(self.x, u_applied)  # a new array: FlockingEnv's log keeps the old one
+            self.x = self._step_rows(self.x, u_applied)  # a new array: FlockingEnv's log keeps the old one
             self.observations, self.rewards, self.reward_terms, self.collided, geo = self._advance(
                 self.blocks[0], self.x, u_applied)
             self.geometries = [geo]
@@ -173,7 +174,7 @@ class SwarmCore:
             parts, geos = [], []
             for block in self.blocks:
                 rows = block[0]
-                self.x[rows] = self.model.step(self.x[rows], u_applied[rows])
+                self.x[rows] = self._step_rows(self.x[rows], u_applied[rows])
                 obs, self.rewards[rows], self.reward_terms[:, rows], self.collided[rows], geo = self._advance(
                     block, self.x[rows], u_applied[rows])
                 parts.append(obs)
@@ -263,7 +264,7 @@ class SwarmCore:
         j_q = self.lattice_irregularity(nbrs) if j_q is None else j_q
         if B == 1:  # the same values from Python scalars (a few microseconds less per step of a small swarm)
             if self.target is not None:
-                cx, cy = (np.add.reduce(self.model.position(self.x), axis=0) / N).tolist()
+                cx, cy = _kernels.centroid(self.model.position(self.x))
                 tx, ty = self.target.tolist()
                 centroid_to_target = math.hypot(cx - tx, cy - ty)
             else:

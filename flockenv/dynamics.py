@@ -18,6 +18,8 @@ from typing import Protocol
 
 import numpy as np
 
+from flockenv import _kernels
+
 
 class Dynamics(Protocol):
     """What a controller and the environment need from a model."""
@@ -109,6 +111,11 @@ class Unicycle:
         out[..., 4] = omega + dt * u[..., 1] / self.inertia
         return out
 
+    def step_rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` of float rows ``x`` (M, 5), ``u`` (M, 2), compiled (the same values, bit for bit):
+        the environment's step of a whole swarm."""
+        return _kernels.unicycle_step(x, u, float(self.dt), float(self.mass), float(self.inertia))
+
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = np.asarray(x, dtype=float)
         batch = np.broadcast_shapes(x.shape[:-1], np.shape(u)[:-1])
@@ -138,6 +145,11 @@ class Unicycle:
 
     def heading(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x)[..., 2]
+
+    def frame_rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``velocity(x)``, ``cos(heading(x))`` and ``sin(heading(x))`` of float rows ``x`` (M, 5), compiled (the
+        same values, bit for bit): what the environment's flat observation needs of each robot's own state."""
+        return _kernels.unicycle_frame(x)
 
     def body_features(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x)[..., 3:5]
@@ -181,6 +193,10 @@ class DoubleIntegrator:
         out[..., 0:2] = x[..., 0:2] + self.dt * x[..., 2:4]
         out[..., 2:4] = x[..., 2:4] + self.dt * u
         return out
+
+    def step_rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` of float rows ``x`` (M, 4), ``u`` (M, 2), compiled (the same values, bit for bit)."""
+        return _kernels.double_integrator_step(x, u, float(self.dt))
 
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])

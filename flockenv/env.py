@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from flockenv import metrics, settings
+from flockenv import _kernels, metrics, settings
 from flockenv.core import (
     ADAPTER_MAX_STEPS,
     AGENT_INFO_KEYS,
@@ -399,9 +399,10 @@ class FlockingEnv(ParallelEnv, EzPickle):
                 values = np.asarray(list(actions.values()))
             except (TypeError, ValueError):
                 values = None
-            if values is not None and values.dtype.kind in "fiu" and values.shape == (n, m) \
-                    and np.isfinite(values).all():
-                values = values.astype(float, copy=False)
+            finite = False
+            if values is not None and values.dtype.kind in "fiu" and values.shape == (n, m):
+                values, finite = _kernels.finite_rows(values)  # a float copy, and whether all are finite
+            if finite:
                 if list(actions) == self.possible_agents:
                     return values
                 u = np.empty((n, m))
@@ -444,7 +445,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
             return {agent: dict(summary) for agent in self.agents}
         nbrs = self._core.neighbours()
         swarm = self._swarm_infos(nbrs)
-        swarm.update(self._summary_infos(swarm["J_q"]))
+        swarm.update(zip(SUMMARY_INFO_KEYS, self._core.stats.summary_one(self._core.steps.item(), swarm["J_q"]),
+                         strict=True))
         n = self.scenario.n_agents
         if terms is None:
             terms = np.zeros((len(TERM_NAMES), n))
@@ -452,9 +454,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
         columns = [nbrs.degree.tolist(), saturated.tolist(), self._core.saturation_count.tolist(), *terms.tolist()]
         infos = {}
         for agent, row in zip(self.agents, zip(*columns, strict=True), strict=True):
-            info = swarm.copy()
-            info.update(zip(_ROW_INFO_KEYS, row, strict=False))  # one entry per key: the columns above
-            infos[agent] = info
+            infos[agent] = info = swarm.copy()
+            for key, value in zip(_ROW_INFO_KEYS, row, strict=True):  # one entry per key: the columns above
+                info[key] = value
         if self.info_mode == "verbose":
             names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
             ends = list(itertools.accumulate(nbrs.degree.tolist()))

@@ -302,7 +302,7 @@ class RunningSummary:
         """:meth:`add_sample` for a single swarm (``n_swarms == 1``): the same d_o (eq. 21: the nearest
         beta-agent, if within r_beta) and the same updates with Python scalars, a few microseconds less per
         step of a small swarm."""
-        d_o = float(np.minimum.reduce(beta_dist, axis=None)) if beta_dist.size else math.inf
+        d_o = _kernels.smallest(beta_dist)  # inf without an obstacle
         if d_o > self.r_beta:
             d_o = math.inf
         self.d_a[0] = d_a

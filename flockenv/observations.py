@@ -90,7 +90,13 @@ def flat_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, wo
     :param world: the scenario's constants (:func:`observation_world`).
     """
     x = sensed.x
-    q, velocity, heading = model.position(x), model.velocity(x), model.heading(x)
+    q = model.position(x)
+    frame_rows = getattr(model, "frame_rows", None)  # the compiled twin of the three lines below, where there is one
+    if frame_rows is not None:
+        velocity, cos, sin = frame_rows(x)
+    else:
+        velocity, heading = model.velocity(x), model.heading(x)
+        cos, sin = np.cos(heading), np.sin(heading)
     if sensed.noisy:
         M, K, n = sensed.x_nb.shape
         x_nb = sensed.x_nb.reshape(M * K, n)
@@ -98,7 +104,7 @@ def flat_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, wo
         nb_src = np.where(sensed.nb_idx >= 0, np.arange(M * K).reshape(M, K), -1)
     else:
         nb_q, nb_velocity, nb_src = q, velocity, sensed.nb_idx
-    return _kernels.flat_observations(q, velocity, np.cos(heading), np.sin(heading), model.body_features(x), nb_q,
+    return _kernels.flat_observations(q, velocity, cos, sin, model.body_features(x), nb_q,
                                       nb_velocity, nb_src, beta_dist, *world)  # the fields of Sensing, World
 
 

@@ -192,3 +192,53 @@ def test_reward_table_matches_the_numpy_formulas():
         np.testing.assert_allclose(table[t], ref[name], rtol=1e-13, atol=1e-15, err_msg=name)
     off = kernels.reward_table(*graph, *step, *config._replace(weights=np.zeros(8), with_target=False))[0]
     assert not off.any()  # weight 0 (and no target): the term is 0
+
+
+STEP_CASES = [(1, 0), (8, 1), (20, 2), (1000, 3)]
+
+
+@pytest.mark.parametrize(("m", "seed"), STEP_CASES)
+def test_compiled_steps_are_the_models_step_bit_for_bit(m, seed):
+    from flockenv.dynamics import DoubleIntegrator, Unicycle
+
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-1.0, 1.0, (m, 2))
+    for model, n in ((Unicycle(mass=1.3, inertia=0.27), 5), (DoubleIntegrator(), 4)):
+        x = rng.normal(0.0, 30.0, (m, n))
+        np.testing.assert_array_equal(model.step_rows(x, u), model.step(x, u), err_msg=type(model).__name__)
+    x = rng.normal(0.0, 30.0, (m, 5))
+    unicycle = Unicycle()
+    velocity, cos, sin = unicycle.frame_rows(x)
+    np.testing.assert_array_equal(velocity, unicycle.velocity(x))
+    np.testing.assert_array_equal(cos, np.cos(unicycle.heading(x)))
+    np.testing.assert_array_equal(sin, np.sin(unicycle.heading(x)))
+
+
+@pytest.mark.parametrize(("m", "seed"), STEP_CASES)
+def test_actuate_is_the_numpy_saturation_and_counters(m, seed):
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-2.0, 2.0, (m, 2))
+    u[0] = [1.0, -1.0]  # on the bounds: not saturated
+    high = np.array([1.0, 1.0])
+    count, sq = rng.integers(0, 5, m), rng.uniform(0.0, 3.0, m)
+    want_count, want_sq = count.copy(), sq.copy()
+    applied, saturated = kernels.actuate(u, -high, high, count, sq)
+    want = np.minimum(np.maximum(u, -high), high)
+    np.testing.assert_array_equal(applied, want)
+    np.testing.assert_array_equal(saturated, (want != u).any(axis=1))
+    assert not saturated[0]
+    np.testing.assert_array_equal(count, want_count + saturated)
+    np.testing.assert_array_equal(sq, want_sq + np.add.reduce(want * want, axis=1))
+
+
+def test_finite_rows_centroid_and_smallest():
+    values = np.array([[1.0, -2.5], [3.0, 4.0]], dtype=np.float32)
+    out, finite = kernels.finite_rows(values)
+    assert finite and out.dtype == np.float64 and out.tolist() == [[1.0, -2.5], [3.0, 4.0]]
+    for bad in (np.nan, np.inf, -np.inf):
+        assert not kernels.finite_rows(np.array([[0.0, bad]]))[1]
+    assert kernels.finite_rows(np.array([[1, 2]]))[0].tolist() == [[1.0, 2.0]]
+    q = np.random.default_rng(4).normal(0.0, 50.0, (20, 5))[:, :2]  # a strided view, as model.position gives
+    assert kernels.centroid(q) == tuple((np.add.reduce(q, axis=0) / 20).tolist())
+    d = np.random.default_rng(5).normal(size=(7, 3))
+    assert kernels.smallest(d) == d.min() and kernels.smallest(np.zeros((4, 0))) == np.inf
