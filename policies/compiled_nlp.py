@@ -1,8 +1,8 @@
 """Compiled twins of the SQP's per-iteration NumPy work on the unicycle (eq. 30), for the batched backend.
 
 With the QPs solved in one compiled call (:mod:`policies.condensed_qp`), what is left of an SQP iteration
-is many small NumPy calls over agents: the linearisation (:meth:`policies.sqp.NLDMPFProblem.linearise`)
-and the merit function's values at each line-search trial (:meth:`~policies.sqp.NLDMPFProblem.evaluate`).
+is many small NumPy calls over agents: the linearisation (:meth:`policies.ocp.NLDMPFProblem.linearise`)
+and the merit function's values at each line-search trial (:meth:`~policies.ocp.NLDMPFProblem.evaluate`).
 For 20 agents these cost their calls' overhead, not their arithmetic. These kernels compute the same
 formulas as plain loops over agents, for the model of the paper, :class:`flockenv.dynamics.Unicycle`
 (eq. 30, forward Euler); ``tests/policies/test_condensed_qp.py`` pins them to the NumPy methods (they

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.sqp import Iterate, LocalProblems, NLDMPFProblem
+from policies.ocp import Iterate, LocalProblems, NLDMPFProblem
 
 
 class IpoptNLP:

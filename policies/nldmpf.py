@@ -32,10 +32,15 @@ from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
 from policies.base import FlockingPolicy, check_startup, neighbours_known
 from policies.network import IdealNetwork, Network
-from policies.sqp import CostWeights, LocalProblems, NLDMPFProblem, SQPSettings, check_qp_solver, check_workers
+from policies.ocp import CostWeights, LocalProblems, NLDMPFProblem
+from policies.sqp import SQPSettings, SQPSolver, check_qp_solver, check_workers
 
 SOLVERS = ("exact", "original")
 """NLDMPF's solver modes: this project's exact-Hessian SQP, or the original's quasi-Newton SQP emulated."""
+
+PHASES = ("messages", "local_problems", "linearise", "qps", "line_search", "other")
+"""The phases of a control step that :meth:`NLDMPF.stats` times (``time_<phase>_s``): the network's delivery, the
+agents' NLP data and warm starts, then the SQP's (:data:`policies.sqp.SQP_PHASES`), and the rest."""
 
 
 BACKEND_OPTIONS = ("qp_solver", "workers")
@@ -155,6 +160,9 @@ class NLDMPF(FlockingPolicy):
         self.seed = int(seed)
         """Seed of the network's randomness (packet loss, random delays), fresh at every reset."""
         self.problem: NLDMPFProblem | None = None
+        """The agents' NLPs (Problems 2-4), set at :meth:`reset`."""
+        self.solver: SQPSolver | None = None
+        """Their SQP and its QP backend (``config.qp_solver``), set at :meth:`reset`."""
 
     @classmethod
     def from_paper(cls, scenario: str = "obstacles", n_sqp: int | None = None,
@@ -177,7 +185,8 @@ class NLDMPF(FlockingPolicy):
         self.d_beta = sc.d_beta if cfg.d_beta is None else cfg.d_beta
         self.d_l = sc.d_l if cfg.d_l is None else cfg.d_l
         self.problem = NLDMPFProblem(self.model, cfg.horizon, cfg.epsilon, self.d, self.d_beta, cfg.weights,
-                                     cfg.qp_solver, cfg.workers)
+                                     compiled=cfg.qp_solver == "batched", workers=cfg.workers)
+        self.solver = SQPSolver(self.problem, cfg.qp_solver, cfg.workers)
         n = len(self.agents)
         self.plans = np.zeros((n, cfg.horizon, self.model.input_dim))  # U*_{i,k-1} = 0 (Algorithm 1)
         self.network.reset(sc.r_c, np.random.default_rng(self.seed))
@@ -185,13 +194,18 @@ class NLDMPF(FlockingPolicy):
         self._sent_plans: dict[int, np.ndarray] = {}  # U*_{j,k-1} of every agent as broadcast at step k
         self.k = 0
         self._stats = {"steps": 0, "agent_steps": 0, "sqp_iterations": 0, "qp_failures": 0, "fallbacks": 0,
-                       "converged": 0, "wall_time_s": 0.0}
+                       "converged": 0, "wall_time_s": 0.0, "time_messages_s": 0.0, "time_local_problems_s": 0.0}
 
     def stats(self) -> dict[str, Any]:
+        """Counts since :meth:`reset` (steps, SQP iterations, QP failures, fallbacks, converged SQPs), the wall time
+        and its split into :data:`PHASES` (``time_<phase>_s``, once reset)."""
         s = dict(self._stats)
         s["mean_sqp_iterations"] = s["sqp_iterations"] / max(s["agent_steps"], 1)
         s["ms_per_agent_step"] = 1e3 * s["wall_time_s"] / max(s["agent_steps"], 1)
         s["qp_solver"] = self.config.qp_solver
+        if self.solver is not None:  # the SQP's phases; "other": checks, bookkeeping and the shifts
+            s.update({f"time_{phase}_s": seconds for phase, seconds in self.solver.seconds.items()})
+            s["time_other_s"] = s["wall_time_s"] - sum(s[f"time_{p}_s"] for p in PHASES if p != "other")
         return s
 
     def act_batch(self, observations: dict[str, np.ndarray], agents: list[str] | None = None) -> np.ndarray:
@@ -213,11 +227,13 @@ class NLDMPF(FlockingPolicy):
         self._sent_plans[self.k] = self.plans.copy()
         receivers, senders, sent = self.network.deliver(idx, self.model.position(states), self.k)
         self.received.update(idx[receivers], senders, sent)
+        delivered = time.perf_counter()
         probs = self._local_problems(idx, observations, states)
         # warm start: own previous plan shifted by one step, zero appended
         U_ws = _shift(self.plans[idx])
         start_it = self.problem.warm_start(probs, U_ws, self.config.sqp.slack_start)
-        result = self.problem.solve(probs, start_it, self.config.sqp)  # lines 5-9
+        prepared = time.perf_counter()
+        result = self.solver.solve(probs, start_it, self.config.sqp)  # lines 5-9
         U = result.iterate.U
         U[result.failed] = start_it.U[result.failed]  # fall back to the shifted previous plan
         U = np.clip(U, -self.problem.u_max, self.problem.u_max)
@@ -232,6 +248,8 @@ class NLDMPF(FlockingPolicy):
         s["fallbacks"] += int(result.failed.sum())
         s["converged"] += int(result.converged.sum())
         s["wall_time_s"] += elapsed
+        s["time_messages_s"] += delivered - start
+        s["time_local_problems_s"] += prepared - delivered
         self.info = {a: {"sqp_iterations": int(result.iterations[r]), "qp_failures": int(result.qp_failures[r]),
                          "fallback": bool(result.failed[r]), "converged": bool(result.converged[r])}
                      for r, a in enumerate(agents)}

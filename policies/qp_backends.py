@@ -1,7 +1,7 @@
 """The QP backends of the SQP: how one SQP iteration's QPs (one per agent still iterating) are solved.
 
 A backend is a small object with one method, :meth:`QPBackend.solve`: given the problem, the batch's
-:class:`~policies.sqp.Linearisation` at the iterate and the rows of the agents still iterating, it writes
+:class:`~policies.ocp.Linearisation` at the iterate and the rows of the agents still iterating, it writes
 each solved agent's step (U, X and slacks, from the iterate) and its largest multiplier of the nonlinear
 rows (the l1 merit's penalty) into the caller's arrays, and, when the SQP keeps them, the multipliers
 themselves (Clarabel's signs: L = J + lambda'(A z - b)). It returns which rows were solved; the SQP
@@ -18,17 +18,13 @@ counts the others as QP failures and falls back.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numba
 import numpy as np
 
 from policies.condensed_qp import SOLVED as CONDENSED_SOLVED
 from policies.condensed_qp import solve_condensed_qps_of, solve_condensed_qps_threaded
+from policies.ocp import Iterate, Linearisation, LocalProblems, NLDMPFProblem, flat_variables
 from policies.qp import SOLVED, ClarabelQP, QPLayout, QPWeights
-
-if TYPE_CHECKING:
-    from policies.sqp import Iterate, Linearisation, LocalProblems, NLDMPFProblem
 
 QP_SOLVERS = ("clarabel", "batched")
 """How each SQP iteration's QPs are solved: "clarabel" = one persistent Clarabel solver per problem shape,
@@ -99,8 +95,6 @@ class ClarabelBackend(QPBackend):
     def solve(self, problem: NLDMPFProblem, probs: LocalProblems, lin: Linearisation, it: Iterate, rows: np.ndarray,
               step: Iterate, lam: np.ndarray, duals: dict[str, np.ndarray] | None, hessian: str,
               bfgs: tuple[dict[int, np.ndarray], Iterate] | None = None) -> np.ndarray:
-        from policies.sqp import _flat
-
         nv, nw = probs.n_neighbours, probs.n_obstacles
         ok = np.zeros(len(rows), dtype=bool)
         for r, b in enumerate(rows):
@@ -110,7 +104,7 @@ class ClarabelBackend(QPBackend):
                 hessians, grad_f = bfgs
                 P = hessians.setdefault(b, np.eye(qp.layout.n_var))
                 data.hessian = P
-                data.linear = _flat(grad_f, b, nv[b], nw[b]) - P @ _flat(it, b, nv[b], nw[b])
+                data.linear = flat_variables(grad_f, b, nv[b], nw[b]) - P @ flat_variables(it, b, nv[b], nw[b])
             status, z, dual = qp.solve(data)
             if status in SOLVED and np.all(np.isfinite(z)):
                 ok[r] = True

@@ -31,14 +31,14 @@ def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "e
     obs, _ = env.reset(seed=0)
     policy.reset(env)
     captured = []
-    solve = policy.problem.solve
+    solve = policy.solver.solve
 
     def recording_solve(probs, start, settings):
         if capture_every and policy.k % capture_every == 0:
             captured.append((probs, start))
         return solve(probs, start, settings)
 
-    policy.problem.solve = recording_solve
+    policy.solver.solve = recording_solve
     times = []
     while env.agents:
         t0 = time.perf_counter()
@@ -65,11 +65,13 @@ def time_ipopt(captured: list, n_sqp: int = 10, max_problems: int = 60) -> dict[
     import flockenv
     from policies import NLDMPFConfig
     from policies.ipopt_reference import IpoptNLP
-    from policies.sqp import NLDMPFProblem, SQPSettings
+    from policies.ocp import NLDMPFProblem
+    from policies.sqp import SQPSettings, SQPSolver
 
     cfg = NLDMPFConfig.from_paper("obstacles", n_sqp=n_sqp)
     model = flockenv.parallel_env(scenario="obstacles").model
     problem = NLDMPFProblem(model, cfg.horizon, cfg.epsilon, cfg.d, cfg.d_beta, cfg.weights)
+    sqp = SQPSolver(problem)
     solvers: dict[tuple[int, int], IpoptNLP] = {}
     settings = SQPSettings(n_sqp=n_sqp, tol=cfg.sqp.tol)
     ipopt_s, sqp_s, gaps = [], [], []
@@ -86,12 +88,12 @@ def time_ipopt(captured: list, n_sqp: int = 10, max_problems: int = 60) -> dict[
             if key not in solvers:  # compile once per shape, and warm both solvers' caches up
                 solvers[key] = IpoptNLP(problem, V, W, tol=1e-8)
                 solvers[key].solve(one, 0, s1)
-                problem.solve(one, s1, settings)
+                sqp.solve(one, s1, settings)
             t0 = time.perf_counter()
             U_ip, _, stats = solvers[key].solve(one, 0, s1)
             ipopt_s.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            result = problem.solve(one, s1, settings)
+            result = sqp.solve(one, s1, settings)
             sqp_s.append(time.perf_counter() - t0)
             gaps.append(float(np.max(np.abs(result.iterate.U[0, 0] - U_ip[0]))))
             count += 1
@@ -102,20 +104,20 @@ def time_ipopt(captured: list, n_sqp: int = 10, max_problems: int = 60) -> dict[
 
 
 def _subset_iterate(it, b: int):
-    from policies.sqp import Iterate
+    from policies.ocp import Iterate
 
     return Iterate(*(x[b:b + 1] for x in it.arrays()))
 
 
 def _compact(probs, V: int, W: int):
-    from policies.sqp import LocalProblems
+    from policies.ocp import LocalProblems
 
     return LocalProblems(probs.x0, probs.nb_pred[:, :V], probs.nb_mask[:, :V], probs.beta[:, :W],
                          probs.beta_mask[:, :W], probs.x_ref, probs.has_ref)
 
 
 def _compact_iterate(it, V: int, W: int):
-    from policies.sqp import Iterate
+    from policies.ocp import Iterate
 
     return Iterate(it.U, it.X, it.s_minus[..., :V], it.s_plus[..., :V], it.s_beta[..., :W])
 
@@ -201,11 +203,16 @@ def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0, workers
     times = 1e3 * np.asarray(times)
     stats = policy.stats()
     budget = 1e3 * policy.dt
-    return {"n_agents": n, "qp_solver": qp_solver, "workers": workers, "steps": steps,
-            "mean_ms_per_control_step": float(times.mean()),
-            "max_ms_per_control_step": float(times.max()), "real_time_budget_ms": budget,
-            "x_real_time": budget / float(times.mean()), "ms_per_agent_step": float(times.mean()) / n,
-            "mean_sqp_iterations": stats["mean_sqp_iterations"], "qp_failures": stats["qp_failures"]}
+    row = {"n_agents": n, "qp_solver": qp_solver, "workers": workers, "steps": steps,
+           "mean_ms_per_control_step": float(times.mean()),
+           "max_ms_per_control_step": float(times.max()), "real_time_budget_ms": budget,
+           "x_real_time": budget / float(times.mean()), "ms_per_agent_step": float(times.mean()) / n,
+           "mean_sqp_iterations": stats["mean_sqp_iterations"], "qp_failures": stats["qp_failures"]}
+    from policies.nldmpf import PHASES
+
+    for phase in PHASES:  # the controller's own clock (NLDMPF.stats): the share of each phase of its wall time
+        row[f"share_{phase}"] = stats[f"time_{phase}_s"] / stats["wall_time_s"]
+    return row
 
 
 @section("nldmpf-scale")
@@ -226,4 +233,9 @@ def bench_nldmpf_scale(args: argparse.Namespace) -> dict[str, Any]:
                                 ("max_ms_per_control_step", "hardest", ".1f"),
                                 ("x_real_time", "x real time", ".2f"), ("ms_per_agent_step", "ms/agent-step", ".3f"),
                                 ("mean_sqp_iterations", "SQP iters", ".2f"), ("vs_clarabel", "x clarabel", ".1f")])
-    return {"rows": rows, "table": table}
+    from policies.nldmpf import PHASES
+
+    shares = format_table([{**row, **{f"share_{p}": 100 * row[f"share_{p}"] for p in PHASES}} for row in rows],
+                          [("n_agents", "N", "d"), ("qp_solver", "QPs", "s"), ("workers", "workers", "d")]
+                          + [(f"share_{p}", f"{p} %", ".1f") for p in PHASES])
+    return {"rows": rows, "table": table + "\n\nshare of each phase of the control step's wall time:\n" + shares}

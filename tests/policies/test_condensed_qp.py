@@ -16,9 +16,10 @@ import flockenv
 from flockenv.dynamics import Unicycle, rollout
 from policies import NLDMPF, NLDMPFConfig
 from policies.condensed_qp import MAX_NEWTON, SOLVED, STATUS, solve_condensed_qps
+from policies.ocp import CostWeights, Iterate, Linearisation, LocalProblems, NLDMPFProblem
 from policies.qp import ClarabelQP, QPLayout, build_cvxpy_qp, default_settings, set_cvxpy_parameters
-from policies.sqp import CostWeights, Iterate, Linearisation, LocalProblems, NLDMPFProblem, SQPSettings
-from tests.policies.test_nldmpf import H, make_instance, random_iterate
+from policies.sqp import SQPSettings, SQPSolver
+from tests.policies.test_nldmpf import H, make_instance, random_iterate, solver_of
 
 SHAPES = [(3, 2, True), (0, 0, False), (4, 0, False), (0, 1, True), (6, 3, True), (6, 3, False)]
 OUTPUTS = ("U", "X", "s_minus", "s_plus", "s_beta", "y_dyn", "y_plus", "y_minus", "y_beta", "biggest", "status",
@@ -54,7 +55,7 @@ _TIGHT: dict = {}  # id(problem) -> (problem, {shape: ClarabelQP}); holding the 
 
 def tight_clarabel(problem: NLDMPFProblem, lin: Linearisation, b: int, nv: int, nw: int, ref: bool) -> dict:
     """Agent b's QP by Clarabel to 1e-11 (as test_fast_qp_matches_cvxpy): primal and duals, unpadded, by name."""
-    base = problem.qp_for(nv, nw, ref)
+    base = solver_of(problem).qp_for(nv, nw, ref)
     solvers = _TIGHT.setdefault(id(problem), (problem, {}))[1]
     if (nv, nw, ref) not in solvers:
         solvers[nv, nw, ref] = ClarabelQP(base.layout, base.weights, problem.u_max, problem._pattern_A,
@@ -104,7 +105,7 @@ def kkt_violation(problem: NLDMPFProblem, lin: Linearisation, b: int, nv: int, n
     matrices, not the condensation): stationarity P z + q + A'y = 0 with the box multipliers of the right sign
     (the rest of the U-gradient), primal feasibility, y >= 0 and complementarity on the inequality rows;
     relative to the size of the data and the multipliers."""
-    qp = problem.qp_for(nv, nw, ref)
+    qp = solver_of(problem).qp_for(nv, nw, ref)
     a, q, rhs = qp.matrices(problem.qp_data(lin, b, nv, nw))
     A = qp.sparse_A(a).toarray()
     P = qp.P.toarray()  # diagonal
@@ -186,7 +187,7 @@ def test_condensed_qp_matches_clarabel_and_cvxpy(nv, nw, ref):
         # bounds rows an inactive slack sits at the interior minimum 0 of its penalty)
         assert_matches(ours, clar, PRIMAL, 1e-7)
         layout = QPLayout(H, 5, 2, nv, nw)
-        qp_problem, var, par = build_cvxpy_qp(layout, problem.qp_for(nv, nw, ref).weights, model.u_max)
+        qp_problem, var, par = build_cvxpy_qp(layout, solver_of(problem).qp_for(nv, nw, ref).weights, model.u_max)
         set_cvxpy_parameters(par, problem.qp_data(lin, 0, nv, nw))
         qp_problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
         assert qp_problem.status == "optimal"
@@ -440,7 +441,7 @@ def tight_clarabel_run(monkeypatch, scenario: str, steps: int, **overrides) -> l
 def test_closed_loop_obstacles_batched_matches_clarabel(obstacle_run, monkeypatch):
     _, _, reference = obstacle_run
     policy, actions = closed_loop("obstacles", "batched", 3)
-    assert policy.problem.qp_solver == "batched"
+    assert policy.solver.qp_solver == "batched" and policy.problem.compiled
     diff = largest_difference(actions, reference)
     assert diff[0] < 1e-5
     assert max(diff) < 5e-4
@@ -545,9 +546,9 @@ def test_sqp_with_batched_qps_follows_the_sqp_with_tight_clarabel(merit, monkeyp
     settings = SQPSettings(n_sqp=6, tol=None, merit=merit)
     results = {}
     for qp_solver in ("clarabel", "batched"):
-        solver = NLDMPFProblem(problem.model, H, 10.0, 7.0, 6.0, problem.weights, qp_solver=qp_solver)
+        nlps = NLDMPFProblem(problem.model, H, 10.0, 7.0, 6.0, problem.weights, compiled=qp_solver == "batched")
         probs = stack_problems([s[2] for s in singles])
-        results[qp_solver] = solver.solve(probs, solver.warm_start(probs, U_start), settings)
+        results[qp_solver] = SQPSolver(nlps, qp_solver).solve(probs, nlps.warm_start(probs, U_start), settings)
     ref, ours = results["clarabel"], results["batched"]
     assert not ours.failed.any() and not ref.failed.any()
     assert np.array_equal(ours.iterations, ref.iterations)
@@ -562,8 +563,8 @@ def test_compiled_linearise_and_evaluate_match_numpy():
     model = Unicycle(dt=0.3)
     weights = CostWeights(q_attr=0.1)
     numpy_problem = NLDMPFProblem(model, H, 10.0, 7.0, 6.0, weights)
-    compiled = NLDMPFProblem(model, H, 10.0, 7.0, 6.0, weights, qp_solver="batched")
-    assert compiled._compiled and not numpy_problem._compiled
+    compiled = NLDMPFProblem(model, H, 10.0, 7.0, 6.0, weights, compiled=True)
+    assert compiled.compiled and not numpy_problem.compiled
     shapes = [(3, 2, True), (0, 0, False), (6, 3, True), (4, 0, False), (0, 1, True)]
     for seed in range(3):
         rng = np.random.default_rng(40 + seed)
@@ -604,7 +605,7 @@ def test_qp_solver_is_validated():
     with pytest.raises(ValueError, match="qp_solver"):
         NLDMPFConfig.from_paper("obstacles", qp_solver="foo")
     with pytest.raises(ValueError, match="qp_solver"):
-        NLDMPFProblem(Unicycle(), H, 10.0, 7.0, 6.0, CostWeights(), qp_solver="foo")
+        SQPSolver(NLDMPFProblem(Unicycle(), H, 10.0, 7.0, 6.0, CostWeights()), qp_solver="foo")
     assert NLDMPFConfig.from_paper("obstacles", qp_solver="batched").qp_solver == "batched"
     assert NLDMPFConfig.from_paper("obstacles").qp_solver == "clarabel"
 

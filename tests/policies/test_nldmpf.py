@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
@@ -10,8 +11,9 @@ import pytest
 import flockenv
 from flockenv.dynamics import Unicycle, rollout
 from policies import NLDMPF, NLDMPFConfig
+from policies.ocp import CostWeights, Iterate, LocalProblems, NLDMPFProblem
 from policies.qp import ClarabelQP, QPLayout, build_cvxpy_qp, default_settings, set_cvxpy_parameters
-from policies.sqp import CostWeights, Iterate, LocalProblems, NLDMPFProblem, SQPSettings
+from policies.sqp import SQPSettings, SQPSolver
 
 H = 5
 
@@ -34,6 +36,12 @@ def make_instance(seed: int = 0, n_nb: int = 3, n_obs: int = 2, ref: bool = True
     weights = CostWeights(q_attr=0.1)
     problem = NLDMPFProblem(model, H, 10.0, 7.0, 6.0, weights)
     return model, problem, probs
+
+
+@functools.cache
+def solver_of(problem: NLDMPFProblem) -> SQPSolver:
+    """The Clarabel SQP of ``problem``, one per problem (its persistent QPs cached with it)."""
+    return SQPSolver(problem)
 
 
 def random_iterate(problem, probs, rng):
@@ -77,7 +85,7 @@ def test_fast_qp_matches_cvxpy(n_nb, n_obs, ref):
     it = random_iterate(problem, probs, np.random.default_rng(3))
     lin = problem.linearise(probs, it)
     data = problem.qp_data(lin, 0, n_nb, n_obs)
-    default = problem.qp_for(n_nb, n_obs, ref)
+    default = solver_of(problem).qp_for(n_nb, n_obs, ref)
     status, z_default, _ = default.solve(data)
     assert status == "Solved"
     tight = default_settings()
@@ -115,7 +123,7 @@ def test_sqp_matches_ipopt(seed, hessian):
 
     model, problem, probs = make_instance(seed=seed)
     start = problem.warm_start(probs, np.zeros((1, H, 2)))
-    result = problem.solve(probs, start, SQPSettings(n_sqp=400, tol=1e-9, hessian=hessian))
+    result = solver_of(problem).solve(probs, start, SQPSettings(n_sqp=400, tol=1e-9, hessian=hessian))
     assert result.converged[0] and not result.failed[0]
     it = result.iterate
     U_ip, X_ip, stats = IpoptNLP(problem, 3, 2, tol=1e-12).solve(probs, 0, start)
@@ -286,7 +294,7 @@ def test_fast_qp_matches_cvxpy_with_lagrangian_hessian():
     lin = problem.linearise(probs, it, duals)
     data = problem.qp_data(lin, 0, 3, 2)
     assert np.all(np.linalg.eigvalsh(data.x_hessian) >= -1e-12)  # convexified blocks
-    base = problem.qp_for(3, 2, True, hessian="lagrangian")
+    base = solver_of(problem).qp_for(3, 2, True, hessian="lagrangian")
     z, var = _tight_fast_and_cvxpy(cp, model, problem, base, data, "state_hessian")
     U, X, *_ = base.layout.split(z)
     assert np.max(np.abs(U - var["U"].value)) < 1e-6
@@ -364,7 +372,7 @@ def test_han_powell_penalties_start_at_gradient_ratios():
     model, problem, probs = make_instance(seed=15, n_nb=2, n_obs=1)
     it = random_iterate(problem, probs, np.random.default_rng(16))
     lin = problem.linearise(probs, it)
-    r = problem.initial_penalties(probs, it, lin)
+    r = solver_of(problem).initial_penalties(probs, it, lin)
     g = problem.cost_gradient(probs, it)
     norm_f = np.sqrt(sum(np.sum(x ** 2) for x in g.arrays()))
     l, j = 2, 1  # the "+" row of neighbour j at step l: grad (Delta - s+) = (G on q_l, -1 on s+_lj)
@@ -385,7 +393,7 @@ def test_fast_qp_matches_cvxpy_with_full_hessian():
     rng = np.random.default_rng(12)
     it = random_iterate(problem, probs, rng)
     data = problem.qp_data(problem.linearise(probs, it), 0, 3, 2)
-    base = problem.qp_for(3, 2, True, hessian="bfgs")
+    base = solver_of(problem).qp_for(3, 2, True, hessian="bfgs")
     n = base.layout.n_var
     Q = rng.normal(size=(n, n)) / np.sqrt(n)
     data.hessian = Q @ Q.T + 0.1 * np.eye(n)
@@ -396,7 +404,7 @@ def test_fast_qp_matches_cvxpy_with_full_hessian():
         assert np.max(np.abs(ours - var[theirs].value)) < 1e-6, theirs
     assert min(sm.min(), sp.min(), sb.min()) > -1e-9  # the slack bounds are rows here
     with pytest.raises(ValueError, match="full_hessian"):
-        problem.qp_for(3, 2, True).solve(data)
+        solver_of(problem).qp_for(3, 2, True).solve(data)
     data.hessian = None
     with pytest.raises(ValueError, match="dense Hessian"):
         base.solve(data)
@@ -411,7 +419,7 @@ def test_bfgs_sqp_converges_to_the_ipopt_solution():
     settings = SQPSettings.original(n_sqp=300, tol=1e-7)  # steps stall at ~2e-7, the QP accuracy floor
     start = problem.warm_start(probs, np.zeros((1, H, 2)), settings.slack_start)
     assert np.all(start.s_plus == 0) and np.all(start.s_beta == 0)  # the original's slack start
-    result = problem.solve(probs, start, settings)
+    result = solver_of(problem).solve(probs, start, settings)
     assert result.converged[0] and not result.failed[0]
     U_ip, X_ip, stats = IpoptNLP(problem, 3, 2, tol=1e-12).solve(probs, 0, start)
     assert stats["success"]
@@ -422,8 +430,9 @@ def test_bfgs_sqp_converges_to_the_ipopt_solution():
 def test_original_solver_is_not_converged_after_one_iteration():
     """One identity-Hessian iteration (the paper's N_SQP = 1) stays far from the NLP's optimum."""
     model, problem, probs = make_instance(seed=0)
-    exact = problem.solve(probs, problem.warm_start(probs, np.zeros((1, H, 2))), SQPSettings(n_sqp=300, tol=1e-9))
-    one = problem.solve(probs, problem.warm_start(probs, np.zeros((1, H, 2)), "zero"), SQPSettings.original(1))
+    solver = solver_of(problem)
+    exact = solver.solve(probs, problem.warm_start(probs, np.zeros((1, H, 2))), SQPSettings(n_sqp=300, tol=1e-9))
+    one = solver.solve(probs, problem.warm_start(probs, np.zeros((1, H, 2)), "zero"), SQPSettings.original(1))
     assert one.iterations[0] == 1 and not one.converged[0]
     assert np.max(np.abs(one.iterate.U[0] - exact.iterate.U[0])) > 1e-2
 
@@ -482,7 +491,7 @@ def test_original_startup_works_with_every_network(network):
 
 
 def test_forward_difference_linearisation_is_close_to_the_exact_one():
-    from policies.sqp import forward_difference_step
+    from policies.ocp import forward_difference_step
 
     model, problem, probs = make_instance(seed=13)
     it = random_iterate(problem, probs, np.random.default_rng(14))
@@ -493,3 +502,21 @@ def test_forward_difference_linearisation_is_close_to_the_exact_one():
     assert np.allclose(forward_difference_step(np.array([0.0, -3.0, 0.5])), np.sqrt(2.0 ** -52) * np.array([1, -3, 1]))
     with pytest.raises(ValueError, match="derivatives"):
         SQPSettings(derivatives="central")
+
+
+@pytest.mark.parametrize("qp_solver", ["clarabel", "batched"])
+def test_stats_split_the_wall_time_into_the_phases(qp_solver):
+    from policies.nldmpf import PHASES
+
+    policy = NLDMPF.from_paper("obstacles", qp_solver=qp_solver)
+    env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=4,
+                                **policy.env_kwargs)
+    obs, _ = env.reset(seed=0)
+    policy.reset(env)
+    assert policy.stats()["time_qps_s"] == 0.0
+    while env.agents:
+        obs, *_ = env.step(policy.act(obs))
+    s = policy.stats()
+    times = [s[f"time_{phase}_s"] for phase in PHASES]
+    assert all(t >= 0 for t in times) and s["time_qps_s"] > 0 and s["time_linearise_s"] > 0
+    assert sum(times) == pytest.approx(s["wall_time_s"], rel=1e-9)
