@@ -39,6 +39,8 @@ import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json, write_npz
 from experiments.rollout import EpisodeRecord, add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
+from policies import registry
+from policies.registry import check_spec, make_policy, split_spec  # noqa: F401 - the scripts' names for them
 
 TABLE_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "collisions", "obstacle_entries",
               "wall_time_s")
@@ -52,7 +54,7 @@ PAPER_TABLE_1 = {
 PAPER_ROW_OF = {"nldmpf": "nldmpf", "nldmpf-original": "nldmpf", "olfati-saber": "olfati-saber"}
 """Which paper row a policy name is compared with."""
 QUICK_DURATION = 15.0
-NLDMPF_BY_SOLVER = {"exact": "nldmpf", "original": "nldmpf-original"}
+NLDMPF_BY_SOLVER = {solver: name for name, solver in registry.NLDMPF_NAMES.items()}
 """Policy name of each NLDMPF solver mode (NLDMPFConfig.from_paper's ``solver``)."""
 
 
@@ -69,82 +71,17 @@ def expand_specs(specs: list[str], solver: str) -> list[str]:
     return list(dict.fromkeys(out))  # each row once
 
 
-def split_spec(spec: str) -> tuple[str | None, str]:
-    """``NAME=SPEC`` -> (NAME, SPEC): a policy under a name of its own (two checkpoints of one run side by side);
-    a plain SPEC -> (None, SPEC). A NAME holds no "/" (so a path with "=" in it stays a path)."""
-    name, sep, rest = spec.partition("=")
-    if sep and name and "/" not in name:
-        return name, rest
-    return None, spec
-
-
-def make_policy(spec: str, scenario: str, nldmpf: dict[str, Any] | None = None):
-    """A policy from its name (``nldmpf``, ``nldmpf-original``, ``olfati-saber``, ``distilled``: the shipped student
-    of the scenario) or a saved model's path (an SB3 ``.zip`` or a student ``.npz``), each also as ``NAME=SPEC``
-    (:func:`split_spec`) to name its rows. ``nldmpf``: the exact NLDMPF's backend options (``qp_solver``,
-    ``workers``: :func:`policies.nldmpf.backend_for`)."""
-    name, spec = split_spec(spec)
-    policy = _make_policy(spec, scenario, nldmpf)
-    if name is not None:
-        policy.name = name
-    return policy
-
-
-def _make_policy(spec: str, scenario: str, nldmpf: dict[str, Any] | None):
-    if spec in NLDMPF_BY_SOLVER.values():
-        from policies import NLDMPF
-        from policies.nldmpf import backend_for
-
-        solver = next(mode for mode, name in NLDMPF_BY_SOLVER.items() if name == spec)
-        policy = NLDMPF.from_paper(scenario, solver=solver, **backend_for(solver, nldmpf))
-        policy.name = spec
-        return policy
-    if spec in ("olfati-saber", "olfati_saber", "os"):
-        from policies.olfati_saber import OlfatiSaber
-
-        return OlfatiSaber.from_paper()
-    check_spec(spec)
-    if spec == "distilled":
-        from policies.learned import pretrained
-
-        return pretrained(scenario)
-    if spec.endswith((".npz", ".json")):
-        from policies.student import load_student
-
-        return load_student(spec)
-    from policies.learned import SB3Policy
-
-    return SB3Policy.load(spec)
-
-
-def check_spec(spec: str) -> None:
-    """``ValueError`` for a policy :func:`make_policy` would not know (checked before any run starts)."""
-    spec = split_spec(spec)[1]
-    known = (*NLDMPF_BY_SOLVER.values(), "olfati-saber", "olfati_saber", "os", "distilled")
-    if spec in known:
-        return
-    if spec.endswith((".npz", ".json")):
-        if not (Path(spec).with_suffix(".npz").exists() and Path(spec).with_suffix(".json").exists()):
-            raise ValueError(f"a student is STEM.npz with STEM.json beside it; {spec!r} is not one")
-    elif not (spec.endswith(".zip") or Path(spec).exists()):
-        raise ValueError(f"unknown policy {spec!r}: use nldmpf, nldmpf-original, olfati-saber, distilled or the path "
-                         "of a saved model (an SB3 .zip or a student .npz)")
-
-
 def make_env(policy: Any, scenario: str, initial_states: str | np.ndarray, duration: float | None,
              transient_skip: float, min_separation: float | None = None):
-    """The env ``policy`` reads (its obs_mode, dt and layout) for one run; ``min_separation`` [m]: random initial
-    positions at least that far apart (:attr:`flockenv.scenarios.Scenario.min_separation`)."""
+    """The env ``policy`` reads (:func:`policies.registry.make_env`) for one run of this script; ``min_separation``
+    [m]: random initial positions at least that far apart (:attr:`flockenv.scenarios.Scenario.min_separation`)."""
     options: dict[str, Any] = {}
     if duration is not None:
         options["duration"] = duration
     if min_separation is not None:
         options["min_separation"] = min_separation
-    if policy.dt is not None:
-        options["dt"] = policy.dt
-    env_kwargs = getattr(policy, "env_kwargs", {})  # e.g. a learned policy's observation layout
-    return flockenv.parallel_env(scenario=scenario, obs_mode=policy.obs_mode, initial_states=initial_states,
-                                 transient_skip=transient_skip, **{**env_kwargs, **options})
+    return registry.make_env(policy, scenario, initial_states=initial_states, transient_skip=transient_skip,
+                             **options)
 
 
 def table_row(name: str, record: EpisodeRecord) -> dict[str, Any]:

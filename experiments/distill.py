@@ -57,6 +57,7 @@ from flockenv.dynamics import Unicycle, make_dynamics
 from flockenv.observations import NEIGHBOUR_FEATURES, observation_size
 from flockenv.scenarios import scaled_start_box
 from policies.nldmpf import backend_for
+from policies.registry import make_env, make_policy
 from policies.student import (
     CRITIC_PREFIXES,
     STUDENT_FORMAT,
@@ -208,13 +209,11 @@ def expert_episode(scenario: str, initial_states: str, seed: int, scenario_optio
     ``beta``, the student's input (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs``
     (S, D) float32 flat observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input
     of its plan) and returns the sample count, the episode's metrics and collision counts."""
-    from policies import NLDMPF
     from policies.student import load_student
 
     start = time.perf_counter()
-    expert = NLDMPF.from_paper(scenario, **backend_for("exact", nldmpf))
-    env = flockenv.parallel_env(scenario=scenario, obs_mode="local", initial_states=initial_states, dt=expert.dt,
-                                **expert.env_kwargs, **scenario_options)
+    expert = make_policy("nldmpf", scenario, nldmpf)
+    env = make_env(expert, scenario, initial_states=initial_states, **scenario_options)
     student = None
     if student_sha256 is not None and beta < 1.0:
         student = load_student(Path(data_dir) / "students" / f"{student_sha256}.npz")
@@ -228,10 +227,9 @@ def expert_episode(scenario: str, initial_states: str, seed: int, scenario_optio
         agents = list(observations)
         x = np.stack([flat[a] for a in agents])
         u = np.stack([labels[a] for a in agents])
-        idx = [expert.index[a] for a in agents]
         obs_rows.append(x)
         action_rows.append(u)
-        plan_rows.append(expert.plans[idx, 1])
+        plan_rows.append(expert.plans_of(agents)[:, 1])
         applied = u
         if student is not None:
             mine = rng.random(len(agents)) >= beta

@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
 from experiments.rollout import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
 from policies.network import BernoulliLossNetwork, IdealNetwork, LossyDelayedNetwork, Network
+from policies.registry import make_env, make_policy
 
 
 def make_network(p: float, delay: int) -> Network:
@@ -36,26 +36,14 @@ def make_network(p: float, delay: int) -> Network:
     return LossyDelayedNetwork(p, delay)
 
 
-def make_policy(name: str, network: Network, seed: int, nldmpf: dict[str, Any] | None = None):
-    if name == "nldmpf":
-        from policies import NLDMPF
-        from policies.nldmpf import backend_for
-
-        return NLDMPF.from_paper("obstacles", network=network, seed=seed, **backend_for("exact", nldmpf))
-    from policies.olfati_saber import OlfatiSaber
-
-    return OlfatiSaber.from_paper(network=network, seed=seed)
-
-
 def run_case(name: str, p: float, delay: int, duration: float | None, safety_radius: float, seed: int,
              progress: bool = False, nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
     """One case of the grid: the policy ``name`` under loss ``p`` and ``delay`` steps (NLDMPF with the backend
     options ``nldmpf``); its row of the table."""
     network = make_network(p, delay)
-    policy = make_policy(name, network, seed, nldmpf)
+    policy = make_policy(name, "obstacles", nldmpf, network=network, seed=seed)
     options = {"duration": duration} if duration is not None else {}
-    env = flockenv.parallel_env(scenario="obstacles", obs_mode=policy.obs_mode, initial_states="paper",
-                                dt=policy.dt, **policy.env_kwargs, **options)
+    env = make_env(policy, "obstacles", initial_states="paper", **options)
     record = run_episode(env, policy, seed=seed, progress=progress, desc=f"{name} p={p} delay={delay}")
     d_a = metrics.min_agent_distance_series(record.states, env.scenario.r_c)
     stats = record.policy_stats

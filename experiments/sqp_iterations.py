@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
 from experiments.rollout import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
-from policies import NLDMPF
+from policies import NLDMPF, NLDMPFConfig
 from policies.nldmpf import SOLVERS, backend_for
+from policies.registry import make_env
 
 PAPER_JQ_FINAL = {1: 0.24, 3: 0.18, 10: 0.0, 100: 0.0}
 """J_q,final of Sec. 4.1 (N_SQP = 10 and 100 'converge to zero')."""
@@ -67,12 +67,12 @@ def run_one(solver: str, n_sqp: int, duration: float, tol: float | None | str, s
             nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
     """The free-flocking run of NLDMPF with ``solver`` and ``n_sqp`` SQP iterations: J_q over time and its
     values at 5, 10 and 15 s and at the end."""
-    policy = NLDMPF.from_paper("free_flocking", n_sqp=n_sqp, solver=solver, startup=startup,
-                               **backend_for(solver, nldmpf))
-    env = flockenv.parallel_env(scenario="free_flocking", obs_mode="local", initial_states="paper",
-                                duration=duration, **policy.env_kwargs)
-    if tol != OWN_TOL:
-        policy.config = replace(policy.config, sqp=replace(policy.config.sqp, tol=tol))
+    config = NLDMPFConfig.from_paper("free_flocking", n_sqp=n_sqp, solver=solver, startup=startup,
+                                     **backend_for(solver, nldmpf))
+    if tol != OWN_TOL:  # the solver mode's settings with another stopping tolerance
+        config = replace(config, sqp=replace(config.sqp, tol=tol))
+    policy = NLDMPF(config)
+    env = make_env(policy, "free_flocking", initial_states="paper", duration=duration)
     sc = env.scenario
     record = run_episode(env, policy, seed=0, progress=False)
     jq = record.series(sc.d, sc.r_c, sc.obstacle_array, sc.r_beta)["J_q"]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from typing import Any
@@ -32,8 +33,8 @@ from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
 from policies.base import FlockingPolicy, check_startup, neighbours_known
 from policies.network import IdealNetwork, Network
-from policies.ocp import CostWeights, LocalProblems, NLDMPFProblem
-from policies.sqp import SQPSettings, SQPSolver, check_qp_solver, check_workers
+from policies.ocp import CostWeights, Iterate, LocalProblems, NLDMPFProblem
+from policies.sqp import SQPResult, SQPSettings, SQPSolver, check_qp_solver, check_workers
 
 SOLVERS = ("exact", "original")
 """NLDMPF's solver modes: this project's exact-Hessian SQP, or the original's quasi-Newton SQP emulated."""
@@ -163,6 +164,9 @@ class NLDMPF(FlockingPolicy):
         """The agents' NLPs (Problems 2-4), set at :meth:`reset`."""
         self.solver: SQPSolver | None = None
         """Their SQP and its QP backend (``config.qp_solver``), set at :meth:`reset`."""
+        self.on_solve: Callable[[int, LocalProblems, Iterate, SQPResult], None] | None = None
+        """Called after every control step's SQP with (k, the agents' NLPs, the warm start, the result), e.g. to
+        record the NLPs a benchmark replays; None (default) calls nothing."""
 
     @classmethod
     def from_paper(cls, scenario: str = "obstacles", n_sqp: int | None = None,
@@ -195,6 +199,12 @@ class NLDMPF(FlockingPolicy):
         self.k = 0
         self._stats = {"steps": 0, "agent_steps": 0, "sqp_iterations": 0, "qp_failures": 0, "fallbacks": 0,
                        "converged": 0, "wall_time_s": 0.0, "time_messages_s": 0.0, "time_local_problems_s": 0.0}
+
+    def plans_of(self, agents: list[str]) -> np.ndarray:
+        """The plans U*_{i,k} (len(agents), H, m) the agents committed at their last control step (a copy; zeros
+        before the first), e.g. a plan's second input as a distillation target."""
+        self._check_bound()
+        return self.plans[[self.index[a] for a in agents]]
 
     def stats(self) -> dict[str, Any]:
         """Counts since :meth:`reset` (steps, SQP iterations, QP failures, fallbacks, converged SQPs), the wall time
@@ -234,6 +244,8 @@ class NLDMPF(FlockingPolicy):
         start_it = self.problem.warm_start(probs, U_ws, self.config.sqp.slack_start)
         prepared = time.perf_counter()
         result = self.solver.solve(probs, start_it, self.config.sqp)  # lines 5-9
+        if self.on_solve is not None:
+            self.on_solve(self.k, probs, start_it, result)
         U = result.iterate.U
         U[result.failed] = start_it.U[result.failed]  # fall back to the shifted previous plan
         U = np.clip(U, -self.problem.u_max, self.problem.u_max)

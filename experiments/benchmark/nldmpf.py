@@ -31,14 +31,13 @@ def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "e
     obs, _ = env.reset(seed=0)
     policy.reset(env)
     captured = []
-    solve = policy.solver.solve
 
-    def recording_solve(probs, start, settings):
-        if capture_every and policy.k % capture_every == 0:
+    def record(k, probs, start, result):
+        if k % capture_every == 0:
             captured.append((probs, start))
-        return solve(probs, start, settings)
 
-    policy.solver.solve = recording_solve
+    if capture_every:
+        policy.on_solve = record
     times = []
     while env.agents:
         t0 = time.perf_counter()

@@ -1,0 +1,107 @@
+"""Policies by name, and the env each one reads: the one place that knows both.
+
+A policy spec is a name of :data:`POLICY_NAMES` (the paper's controllers and the shipped student) or the path of a
+saved model (a stable-baselines3 ``.zip``, a student ``.npz``), optionally as ``NAME=SPEC`` to give its results a
+name of its own (two checkpoints of one run side by side)::
+
+    >>> from policies.registry import make_env, make_policy
+    >>> policy = make_policy("olfati-saber")
+    >>> env = make_env(policy, "obstacles", initial_states="paper", duration=20.0)
+
+:func:`make_env` builds the :class:`~flockenv.env.FlockingEnv` a policy expects (its ``obs_mode``, its ``dt`` and
+its ``env_kwargs``, e.g. a student's observation layout), with any other env argument on top. The experiment
+scripts (``compare``, ``robustness``, ``distill``, the benchmarks) build their policies and envs here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import flockenv
+from policies.base import FlockingPolicy
+from policies.network import Network
+
+NLDMPF_NAMES = {"nldmpf": "exact", "nldmpf-original": "original"}
+"""The NLDMPF spec of each solver mode (:data:`policies.nldmpf.SOLVERS`): this project's exact SQP, or the
+original's quasi-Newton SQP emulated."""
+ALIASES = {"olfati_saber": "olfati-saber", "os": "olfati-saber"}
+POLICY_NAMES = (*NLDMPF_NAMES, "olfati-saber", "distilled")
+"""The policies known by name: NLDMPF (both solver modes), Olfati-Saber and ``distilled`` (the shipped student of
+the scenario, :func:`policies.learned.pretrained`)."""
+
+
+def split_spec(spec: str) -> tuple[str | None, str]:
+    """``NAME=SPEC`` -> (NAME, SPEC); a plain SPEC -> (None, SPEC). A NAME holds no "/" (so a path with "=" in it
+    stays a path)."""
+    name, sep, rest = spec.partition("=")
+    if sep and name and "/" not in name:
+        return name, rest
+    return None, spec
+
+
+def check_spec(spec: str) -> None:
+    """``ValueError`` for a spec :func:`make_policy` would not know (cheap: check every spec before a run starts)."""
+    spec = split_spec(spec)[1]
+    if spec in POLICY_NAMES or spec in ALIASES:
+        return
+    if spec.endswith((".npz", ".json")):
+        if not (Path(spec).with_suffix(".npz").exists() and Path(spec).with_suffix(".json").exists()):
+            raise ValueError(f"a student is STEM.npz with STEM.json beside it; {spec!r} is not one")
+    elif not (spec.endswith(".zip") or Path(spec).exists()):
+        raise ValueError(f"unknown policy {spec!r}: use one of {POLICY_NAMES} or the path of a saved model "
+                         "(an SB3 .zip or a student .npz)")
+
+
+def make_policy(spec: str, scenario: str = "obstacles", nldmpf: dict[str, Any] | None = None,
+                network: Network | None = None, seed: int = 0) -> FlockingPolicy:
+    """The policy of ``spec`` (see the module docstring) with the original run's settings for ``scenario``.
+
+    :param nldmpf: the exact NLDMPF's backend options (``qp_solver``, ``workers``:
+        :func:`policies.nldmpf.backend_for`); the original solver's row always runs on Clarabel.
+    :param network: the communication network of NLDMPF and Olfati-Saber (default ideal), ``seed`` its randomness.
+    """
+    name, spec = split_spec(spec)
+    spec = ALIASES.get(spec, spec)
+    policy = _make(spec, scenario, nldmpf, network, seed)
+    if name is not None:
+        policy.name = name
+    return policy
+
+
+def _make(spec: str, scenario: str, nldmpf: dict[str, Any] | None, network: Network | None,
+          seed: int) -> FlockingPolicy:
+    if spec in NLDMPF_NAMES:
+        from policies.nldmpf import NLDMPF, backend_for
+
+        solver = NLDMPF_NAMES[spec]
+        policy = NLDMPF.from_paper(scenario, network=network, seed=seed, solver=solver, **backend_for(solver, nldmpf))
+        policy.name = spec
+        return policy
+    if spec == "olfati-saber":
+        from policies.olfati_saber import OlfatiSaber
+
+        return OlfatiSaber.from_paper(network=network, seed=seed)
+    check_spec(spec)
+    if spec == "distilled":
+        from policies.learned import pretrained
+
+        return pretrained(scenario)
+    if spec.endswith((".npz", ".json")):
+        from policies.student import load_student
+
+        return load_student(spec)
+    from policies.learned import SB3Policy
+
+    return SB3Policy.load(spec)
+
+
+def make_env(policy: FlockingPolicy, scenario: str = "obstacles", **overrides: Any) -> flockenv.FlockingEnv:
+    """The :class:`~flockenv.env.FlockingEnv` that ``policy`` reads: its ``obs_mode``, its ``dt`` (when it has one)
+    and its ``env_kwargs``; ``overrides`` (any other env argument: ``initial_states``, ``duration``,
+    ``transient_skip``, ``min_separation``, ...) on top."""
+    options = dict(getattr(policy, "env_kwargs", {}))
+    if policy.dt is not None:
+        options["dt"] = policy.dt
+    options.update(overrides)
+    return flockenv.parallel_env(scenario=scenario, obs_mode=policy.obs_mode, **options)
