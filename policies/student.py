@@ -1,7 +1,7 @@
 """The distilled student: one parameter-shared SB3 ``ActorCriticPolicy`` acting for every robot on the flat
 observation, kept as plain weights and JSON so that loading it runs no code.
 
-``STEM.npz`` (written by :func:`experiments.distill.save_student`) holds the actor's part of the policy's
+``STEM.npz`` (written by :func:`save_student`) holds the actor's part of the policy's
 ``state_dict`` (``param/<name>`` arrays) and the observation statistics (``obs_mean``, ``obs_var``);
 ``STEM.json`` the network's shape (:class:`StudentSpec`), the normalisation's clip and epsilon, and what
 :class:`~policies.learned.SB3Policy` needs to play it (``name``, ``dt``, ``env_kwargs`` of the observation
@@ -16,7 +16,7 @@ the starting point of PPO fine-tuning (``train_rl --init-student``).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +131,21 @@ def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str
     return policy, spec, stats, meta
 
 
+def save_student(path: str | Path, policy: Any, spec: StudentSpec, stats: ObsStats, meta: dict[str, Any]) -> Path:
+    """``STEM.npz`` (the actor's weights, the observation statistics) and ``STEM.json`` (spec, normalisation,
+    ``meta``: at least ``name``, ``dt`` and ``env_kwargs``), each written atomically; returns the ``.npz`` path.
+    :func:`read_student` reads them back."""
+    from flockenv._atomic import write_json, write_npz
+
+    path = Path(path).with_suffix(".npz")
+    arrays = {f"param/{k}": v.detach().cpu().numpy() for k, v in policy.state_dict().items()
+              if not k.startswith(CRITIC_PREFIXES)}  # the actor only: imitation never trains the critic
+    write_npz(path, obs_mean=stats.mean, obs_var=stats.var, **arrays)
+    write_json(path.with_suffix(".json"), {"format": STUDENT_FORMAT, "spec": asdict(spec),
+                                           "clip_obs": stats.clip_obs, "epsilon": stats.epsilon, **meta})
+    return path
+
+
 def load_student(path: str | Path, name: str | None = None) -> Any:
     """A student file as a :class:`~policies.learned.SB3Policy` (plays it like any learned policy)."""
     from policies.learned import SB3Policy
@@ -149,4 +164,4 @@ def file_sha256(path: str | Path) -> str:
 
 
 __all__ = ["ACTOR_PREFIXES", "CRITIC_PREFIXES", "STUDENT_FORMAT", "actor_parameters", "StudentSpec", "ObsStats",
-           "make_student", "read_student", "load_student", "file_sha256"]
+           "make_student", "save_student", "read_student", "load_student", "file_sha256"]

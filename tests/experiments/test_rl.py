@@ -195,8 +195,7 @@ def test_cli_has_one_option_per_config_field():
 def test_ppo_from_a_student_starts_with_its_actions(tmp_path):
     """--init-student: PPO's actor is the student's (same inputs for the same observations, through the
     VecNormalize statistics it starts from), its critic fresh; a layout other than the student's is refused."""
-    from experiments.distill import save_student
-    from policies.student import ObsStats, StudentSpec, load_student, make_student
+    from policies.student import ObsStats, StudentSpec, load_student, make_student, save_student
 
     spec = StudentSpec(obs_dim=2 + 6 * 4 + 4 * 2 + 4, net_arch=(32, 32))
     stats = ObsStats(np.linspace(-1, 1, spec.obs_dim), np.linspace(0.5, 2.0, spec.obs_dim))

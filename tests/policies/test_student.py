@@ -7,9 +7,8 @@ import pytest
 
 import flockenv
 from experiments import compare
-from experiments.distill import save_student
 from policies.learned import SB3Policy
-from policies.student import ObsStats, StudentSpec, load_student, make_student, read_student
+from policies.student import ObsStats, StudentSpec, load_student, make_student, read_student, save_student
 
 META = {"name": "student", "dt": 0.3, "env_kwargs": {"max_neighbours": 6, "max_obstacles": 2, "dynamics": "unicycle"}}
 

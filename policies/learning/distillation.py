@@ -1,0 +1,470 @@
+"""Distillation of NLDMPF into a parameter-shared student: behaviour cloning, DAgger and a safety fine-tuning.
+
+Round 0 (behaviour cloning): NLDMPF (the expert, :class:`policies.NLDMPF` with the paper's settings) flies
+``episodes`` episodes: the paper's start and random starts of random swarm sizes (``agents``, the start box
+scaled to keep the robots' density, robots at least ``min_separation`` apart) and, in the obstacle scenario,
+obstacle layouts jittered about the paper's (``obstacle_jitter``). Every robot-step gives a sample: the robot's
+flat observation (:meth:`flockenv.env.FlockingEnv.flat_observations`, the student's input) and the expert's input
+(the label). The student (:mod:`policies.student`: an SB3 ``ActorCriticPolicy``, 2 x 256 tanh by default) is
+fitted to the labels (mean squared error of its mean action).
+
+Rounds 1, 2, ... (DAgger, Ross et al. 2011): the student drives; each robot applies the expert's input with
+probability beta_r = ``beta0 * beta_decay^(r-1)`` and the student's otherwise, NLDMPF labels every robot-step of
+the states so reached (it keeps its own plans as in closed loop: its warm start and the plans it broadcasts are
+its own, whatever was applied), the data set grows and the student is trained on all of it.
+
+Safety fine-tuning (``safety_steps``, after the last round): Adam steps on all the data (5% held out) of the
+imitation loss plus ``safety_weight`` times a safety term, :func:`predicted_intrusion`: how far the student's
+input, held for ``safety_horizon`` steps of eq. 30 with every sensed neighbour moving on at its sensed velocity,
+brings a neighbour inside ``safety_radius``. Close encounters are a few in a thousand samples, so the mean squared
+error alone averages NLDMPF's hard evasive inputs away; this term uses the known dynamics to make those errors
+cost.
+
+From Python (the episodes one after another; ``experiments.distill`` maps them over a Ray sweep instead)::
+
+    >>> from policies.learning import DistillConfig, distill
+    >>> from policies.student import load_student
+    >>> path = distill(DistillConfig(scenario="free_flocking", rounds=2, episodes=2, duration=10.0,
+    ...                              gradient_steps=300), "runs/my_student")  # doctest: +SKIP
+    >>> student = load_student(path)  # doctest: +SKIP
+
+The folder gets the samples of every episode (``data/KEY.npz``), the student of each round
+(``students/round_R.npz`` + ``.json``), the fine-tuned one (``students/safety.npz``), the last of them also as
+``student.npz``, and ``distill.json``, the record of every round.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import flockenv
+from flockenv import metrics
+from flockenv._atomic import write_json, write_npz
+from flockenv.dynamics import Unicycle, make_dynamics
+from flockenv.observations import NEIGHBOUR_FEATURES, observation_size
+from flockenv.scenarios import scaled_start_box
+from policies.nldmpf import backend_for
+from policies.registry import make_env, make_policy
+from policies.student import (
+    ObsStats,
+    StudentSpec,
+    actor_parameters,
+    file_sha256,
+    make_student,
+    read_student,
+    save_student,
+)
+
+EpisodeMapper = Callable[[Callable[..., dict[str, Any]], list[tuple[str, dict[str, Any]]], str], list[dict[str, Any]]]
+"""How a round's episodes are run: ``mapper(episode, [(key, settings), ...], desc)`` returns
+``[episode(**settings) for each]`` in order (:func:`run_in_order` one after another; ``experiments.distill`` a
+resumable Ray sweep)."""
+
+
+def run_in_order(episode: Callable[..., dict[str, Any]], runs: list[tuple[str, dict[str, Any]]],
+                 desc: str = "") -> list[dict[str, Any]]:
+    """The default :data:`EpisodeMapper`: every episode in this process, one after another."""
+    return [episode(**settings) for _, settings in runs]
+
+
+TARGETS = ("action", "plan2")
+"""What the student imitates: the expert's applied input u*_{k|k} (``action``) or the mean of the first two inputs
+of its plan (``plan2``: without the period-2 alternation of NLDMPF's torque between neighbours)."""
+SAFETY_LOSSES = ("intrusion", "excess")
+"""The safety term of the final fine-tuning: :func:`predicted_intrusion` of the student's input (``intrusion``:
+every predicted close pass costs, also one the expert's input would not avoid) or :func:`intrusion_excess`
+(``excess``: only where the student's input is predicted less safe than the expert's: its label, which with
+``target="plan2"`` is the mean of its plan's first two inputs)."""
+EVAL_SEEDS_BELOW = 10_000
+"""Training episodes use seeds from here on, so that compare's ``--seeds`` (0, 1, ...) are unseen starts."""
+
+
+@dataclass
+class DistillConfig:
+    """Settings of one distillation (written to ``distill.json``)."""
+
+    scenario: str = "obstacles"
+    rounds: int = 4
+    """Data rounds: round 0 behaviour cloning (the expert drives), then DAgger rounds."""
+    episodes: int = 12
+    """Expert episodes per round (the first from the paper's start, the others random)."""
+    duration: float | None = None
+    """Simulated seconds per episode (default: the scenario's, 300 s / 50 s)."""
+    short_episodes: int = 0
+    """Further random-start episodes per round of ``short_duration`` each: the first seconds after a random start
+    (robots close together at random speeds, where a student collides) are 5 s of a 300 s episode otherwise."""
+    short_duration: float = 20.0
+    agents: tuple[int, int] = (8, 40)
+    """Swarm sizes of the random episodes, drawn uniformly in [LOW, HIGH]."""
+    min_separation: float = 2.0
+    """Random initial positions at least this far apart [m]."""
+    obstacle_jitter: float = 3.0
+    """Half the random episodes move every obstacle centre by U(-j, j) per coordinate [m] (0: the paper's layout)."""
+    beta0: float = 0.5
+    beta_decay: float = 0.5
+    target: str = "action"
+    """What the student imitates (:data:`TARGETS`)."""
+    net_arch: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
+    gradient_steps: int = 3000
+    """Adam steps per round (on all the data so far)."""
+    batch_size: int = 2048
+    learning_rate: float = 1e-3
+    validation: float = 0.05
+    """Share of each round's samples held out for the validation loss."""
+    safety_steps: int = 0
+    """Adam steps of a final safety fine-tuning of the last round's student on all the data (the share
+    ``validation`` held out; 0: none): the imitation loss plus ``safety_weight`` times a safety term
+    (``safety_loss``), the learning rate cosine-decayed from ``safety_learning_rate``."""
+    safety_loss: str = "intrusion"
+    """The safety term (:data:`SAFETY_LOSSES`)."""
+    safety_weight: float = 100.0
+    safety_radius: float = 2.0
+    """r_s of :func:`predicted_intrusion` [m] (twice ``flockenv.metrics.SAFETY_RADIUS``)."""
+    safety_horizon: int = 5
+    """Steps of eq. 30 that :func:`predicted_intrusion` looks ahead (5 x 0.3 s)."""
+    safety_learning_rate: float = 1e-4
+    max_neighbours: int = 6
+    max_obstacles: int = 2
+    seed: int = 0
+    torch_threads: int = 2
+    extra_scenario: dict[str, Any] = field(default_factory=dict)
+    """Further scenario fields of every episode (e.g. a shorter ``dt`` is not allowed: NLDMPF runs at 0.3 s)."""
+    nldmpf: dict[str, Any] = field(default_factory=dict)
+    """The expert NLDMPF's backend options (``qp_solver``, ``workers``: :func:`policies.nldmpf.backend_for`;
+    ``{"qp_solver": "batched"}`` labels the episodes 6-10x faster)."""
+
+    def __post_init__(self) -> None:
+        flockenv.make_scenario(self.scenario)
+        backend_for("exact", self.nldmpf)
+        low, high = self.agents
+        if self.short_episodes < 0 or not (math.isfinite(self.short_duration) and self.short_duration > 0):
+            raise ValueError(f"short_episodes must be >= 0 and short_duration positive and finite, got "
+                             f"{self.short_episodes}, {self.short_duration}")
+        if not (2 <= low <= high) or self.rounds < 1 or self.episodes < 1:
+            raise ValueError(f"need 2 <= agents LOW <= HIGH, rounds >= 1 and episodes >= 1; got agents "
+                             f"{self.agents}, rounds {self.rounds}, episodes {self.episodes}")
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        for name in ("beta0", "beta_decay"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("min_separation", "obstacle_jitter"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"duration must be positive and finite, got {self.duration}")
+        if not 0.0 < self.validation < 0.5 or self.gradient_steps < 1 or self.batch_size < 1:
+            raise ValueError("validation must be in (0, 0.5), gradient_steps and batch_size >= 1")
+        if self.safety_loss not in SAFETY_LOSSES:
+            raise ValueError(f"safety_loss must be one of {SAFETY_LOSSES}, got {self.safety_loss!r}")
+        if self.safety_steps < 0 or self.safety_horizon < 1:
+            raise ValueError(f"safety_steps must be >= 0 and safety_horizon >= 1, got {self.safety_steps}, "
+                             f"{self.safety_horizon}")
+        for name in ("safety_weight", "safety_radius", "safety_learning_rate"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+
+    def beta(self, round_: int) -> float:
+        """The probability that a robot applies the expert's input in round ``round_`` (1 in round 0)."""
+        return 1.0 if round_ == 0 else self.beta0 * self.beta_decay ** (round_ - 1)
+
+    def episode_settings(self, round_: int) -> list[dict[str, Any]]:
+        """The settings of round ``round_``'s episodes (seeded by the round: the same every time)."""
+        base = flockenv.make_scenario(self.scenario)
+        rng = np.random.default_rng([self.seed, round_])
+        episodes = []
+        for e in range(self.episodes + self.short_episodes):
+            short = e >= self.episodes
+            paper = e == 0 and base.paper_states is not None
+            n = base.n_agents if paper else int(rng.integers(self.agents[0], self.agents[1] + 1))
+            options: dict[str, Any] = dict(self.extra_scenario)
+            if not paper:
+                options.update(**scaled_start_box(base, n), min_separation=self.min_separation)
+                if base.obstacles and self.obstacle_jitter > 0 and e % 2 == 1:
+                    shift = rng.uniform(-self.obstacle_jitter, self.obstacle_jitter, (len(base.obstacles), 2))
+                    rows = np.asarray(base.obstacles, float)
+                    rows[:, :2] += shift
+                    options["obstacles"] = rows.tolist()
+            if short:
+                options["duration"] = self.short_duration
+            elif self.duration is not None:
+                options["duration"] = self.duration
+            episodes.append({"scenario": self.scenario, "initial_states": "paper" if paper else "random",
+                             "seed": EVAL_SEEDS_BELOW + 1000 * round_ + e, "scenario_options": options})
+            if self.nldmpf:  # (absent by default: runs of earlier distillations, without the key, still resume)
+                episodes[-1]["nldmpf"] = dict(self.nldmpf)
+        return episodes
+
+
+# ---------------------------------------------------------------------- expert episodes
+
+
+def expert_episode(scenario: str, initial_states: str, seed: int, scenario_options: dict[str, Any], beta: float,
+                   student_sha256: str | None, max_neighbours: int, max_obstacles: int, data_dir: str,
+                   key: str, nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One episode of a round: NLDMPF labels every robot-step; each robot applies the label with probability
+    ``beta``, the student's input (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs``
+    (S, D) float32 flat observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input
+    of its plan) and returns the sample count, the episode's metrics and collision counts."""
+    from policies.student import load_student
+
+    start = time.perf_counter()
+    expert = make_policy("nldmpf", scenario, nldmpf)
+    env = make_env(expert, scenario, initial_states=initial_states, **scenario_options)
+    student = None
+    if student_sha256 is not None and beta < 1.0:
+        student = load_student(Path(data_dir) / "students" / f"{student_sha256}.npz")
+    rng = np.random.default_rng([seed, 1])
+    observations, _ = env.reset(seed=seed)
+    expert.reset(env)
+    obs_rows, action_rows, plan_rows = [], [], []
+    while env.agents:
+        flat = env.flat_observations(max_neighbours, max_obstacles)
+        labels = expert.act(observations)
+        agents = list(observations)
+        x = np.stack([flat[a] for a in agents])
+        u = np.stack([labels[a] for a in agents])
+        obs_rows.append(x)
+        action_rows.append(u)
+        plan_rows.append(expert.plans_of(agents)[:, 1])
+        applied = u
+        if student is not None:
+            mine = rng.random(len(agents)) >= beta
+            applied = np.where(mine[:, None], student.act_batch(x), u)
+        observations, *_ = env.step(dict(zip(agents, applied, strict=True)))
+    write_npz(Path(data_dir) / f"{key}.npz", obs=np.concatenate(obs_rows).astype(np.float32),
+              action=np.concatenate(action_rows).astype(np.float32), plan1=np.concatenate(plan_rows).astype(np.float32))
+    t, states, _ = env.trajectory()
+    summary = env.episode_summary().as_dict()
+    summary.update(metrics.collision_counts(t, states, env.scenario.obstacle_array))
+    return {"samples": int(sum(len(x) for x in obs_rows)), "n_agents": env.scenario.n_agents,
+            "summary": summary, "qp_failures": int(expert.stats()["qp_failures"]),
+            "wall_time_s": time.perf_counter() - start}
+
+
+# ---------------------------------------------------------------------- training
+
+
+def load_data(files: list[Path], target: str) -> tuple[np.ndarray, np.ndarray]:
+    """The samples of ``files`` as (observations, labels) (``target``: :data:`TARGETS`)."""
+    xs, ys = [], []
+    for path in files:
+        with np.load(path, allow_pickle=False) as data:
+            xs.append(data["obs"])
+            ys.append(data["action"] if target == "action" else 0.5 * (data["action"] + data["plan1"]))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, radius: float,
+                        horizon: int) -> Any:
+    """How far a robot's input is predicted to bring its neighbours inside ``radius``: for flat observations
+    ``obs`` (B, D) (raw, not normalised) and inputs ``u`` (B, 2) (torch tensors), ``sum_{k=1..H} sum_j mask_j
+    relu(radius - |p_j(k) - q(k)|)^2`` (B,), where q(k) follows ``horizon`` forward-Euler steps of eq. 30 from
+    the robot's own (v, omega) under ``u`` held and saturated to ``model.u_max`` (its gradient passed straight
+    through the saturation), and each sensed neighbour j moves on at its sensed velocity, all in the robot's
+    body frame at k = 0 (the flat observation's, :func:`flockenv.observations.flat_observations`)."""
+    import torch
+
+    high = torch.tensor(model.u_max, dtype=u.dtype, device=u.device)
+    u = u - (u - torch.maximum(torch.minimum(u, high), -high)).detach()
+    v, omega = obs[:, 0], obs[:, 1]
+    nb = obs[:, 2:2 + NEIGHBOUR_FEATURES * max_neighbours].reshape(len(obs), max_neighbours, NEIGHBOUR_FEATURES)
+    p, mask = nb[..., :2], nb[..., 5]
+    nb_velocity = nb[..., 2:4] + torch.stack([v, torch.zeros_like(v)], dim=-1)[:, None]  # own (v, 0) + relative
+    qx, qy, psi = torch.zeros_like(v), torch.zeros_like(v), torch.zeros_like(v)
+    total = torch.zeros_like(v)
+    for k in range(1, horizon + 1):
+        qx, qy = qx + model.dt * torch.cos(psi) * v, qy + model.dt * torch.sin(psi) * v  # eq. 30
+        psi, v, omega = (psi + model.dt * omega, v + model.dt * u[:, 0] / model.mass,
+                         omega + model.dt * u[:, 1] / model.inertia)
+        rel = p + nb_velocity * (k * model.dt) - torch.stack([qx, qy], dim=-1)[:, None]
+        dist = torch.sqrt(torch.sum(rel**2, dim=-1) + 1e-12)
+        total = total + torch.sum(mask * torch.relu(radius - dist) ** 2, dim=-1)
+    return total
+
+
+def intrusion_excess(obs: Any, u: Any, u_expert: Any, model: Unicycle, cfg: DistillConfig) -> Any:
+    """``relu(I(u) - I(u_expert))`` (B,) with I = :func:`predicted_intrusion` (``cfg``'s radius and horizon):
+    zero where the student's input is predicted as safe as the expert's, so that it penalises the unsafe
+    errors only, never a close pass that no input could avoid."""
+    import torch
+
+    def intrusion(inputs: Any) -> Any:
+        return predicted_intrusion(obs, inputs, model, cfg.max_neighbours, cfg.safety_radius, cfg.safety_horizon)
+
+    return torch.relu(intrusion(u) - intrusion(u_expert))
+
+
+def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg: DistillConfig,
+                seed: int, safety_model: Unicycle | None = None) -> dict[str, float]:
+    """Adam on the mean squared error between the student's mean action and the labels ``y``, ``gradient_steps``
+    minibatches drawn from ``x``, a share ``validation`` held out; the final training and validation losses.
+    With ``safety_model`` (the robots' eq. 30), the safety fine-tuning instead: ``safety_steps`` minibatches of
+    the loss plus ``safety_weight`` times the ``safety_loss`` term (:data:`SAFETY_LOSSES`), the learning rate
+    cosine-decayed from ``safety_learning_rate``."""
+    import torch
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(x))
+    n_val = max(1, int(len(x) * cfg.validation))
+    val, train = order[:n_val], order[n_val:]
+    raw = torch.from_numpy(np.asarray(x, dtype=np.float32))
+    xt = torch.from_numpy(stats.normalize(x))
+    yt = torch.from_numpy(np.asarray(y, dtype=np.float32))
+    safety = safety_model is not None
+    steps = cfg.safety_steps if safety else cfg.gradient_steps
+    optimiser = torch.optim.Adam(actor_parameters(policy), lr=cfg.safety_learning_rate if safety else cfg.learning_rate)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps) if safety else None
+
+    def mean_action(batch: torch.Tensor) -> torch.Tensor:
+        return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(batch)))
+
+    def safety_term(rows: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if cfg.safety_loss == "excess":
+            return torch.mean(intrusion_excess(raw[rows], u, yt[rows], safety_model, cfg))
+        return torch.mean(predicted_intrusion(raw[rows], u, safety_model, cfg.max_neighbours, cfg.safety_radius,
+                                              cfg.safety_horizon))
+
+    policy.set_training_mode(True)
+    losses, safety_values = [], []
+    for step in range(steps):
+        rows = torch.from_numpy(train[rng.integers(0, len(train), cfg.batch_size)])
+        u = mean_action(xt[rows])
+        loss = imitation = torch.mean((u - yt[rows]) ** 2)
+        if safety:
+            penalty = safety_term(rows, u)
+            loss = imitation + cfg.safety_weight * penalty
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if schedule is not None:
+            schedule.step()
+        if step >= steps - 100:
+            losses.append(imitation.item())
+            if safety:
+                safety_values.append(penalty.item())
+    policy.set_training_mode(False)
+    with torch.no_grad():
+        rows = torch.from_numpy(val)
+        u = mean_action(xt[rows])
+        fit = {"train_loss": float(np.mean(losses)), "val_loss": float(torch.mean((u - yt[rows]) ** 2)),
+               "label_variance": float(torch.mean(torch.var(yt[rows], dim=0)))}
+        if safety:
+            fit.update(train_safety=float(np.mean(safety_values)), val_safety=float(safety_term(rows, u)))
+    return fit
+
+
+# ---------------------------------------------------------------------- the loop
+
+
+def distill(cfg: DistillConfig, out: str | Path, map_episodes: EpisodeMapper = run_in_order,
+            resume: bool = False) -> Path:
+    """Behaviour cloning, DAgger and the safety fine-tuning of ``cfg`` (the module docstring) into the folder
+    ``out``; each round's episodes run by ``map_episodes``. ``resume``: reuse what an interrupted run in ``out``
+    finished (a round's student if it was fitted on the same data). Returns ``OUT/student.npz``."""
+    import torch
+
+    out = Path(out)
+
+    torch.set_num_threads(max(1, cfg.torch_threads))
+    sc = flockenv.make_scenario(cfg.scenario, **cfg.extra_scenario)  # the episodes' robots (dt, u_max, eq. 30)
+    spec = StudentSpec(obs_dim=observation_size(cfg.max_neighbours, cfg.max_obstacles),
+                       action_high=tuple(float(v) for v in sc.u_max), net_arch=tuple(cfg.net_arch),
+                       activation=cfg.activation)
+    meta = {"name": "distilled", "dt": sc.dt, "scenario": cfg.scenario, "obs_mode": "flat",
+            "env_kwargs": {"max_neighbours": cfg.max_neighbours, "max_obstacles": cfg.max_obstacles,
+                           "dynamics": "unicycle"}, "distill": asdict(cfg)}
+    for folder in (out / "data" / "students", out / "students"):
+        folder.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)  # the student's initial weights: a run is reproducible from its seed
+    policy, student_sha, files, record = make_student(spec), None, [], {"config": asdict(cfg), "rounds": []}
+    earlier = {}  # the record of the rounds an interrupted run finished (their wall times)
+    if resume and (out / "distill.json").exists():
+        earlier = {r["round"]: r for r in json.loads((out / "distill.json").read_text())["rounds"]}
+    for r in range(cfg.rounds):
+        beta = cfg.beta(r)
+        runs = [(f"round{r}_episode{e}", {**settings, "beta": beta, "student_sha256": student_sha if r else None,
+                                          "max_neighbours": cfg.max_neighbours, "max_obstacles": cfg.max_obstacles,
+                                          "key": f"round{r}_episode{e}"})
+                for e, settings in enumerate(cfg.episode_settings(r))]
+        start = time.perf_counter()
+        episodes = map_episodes(partial(expert_episode, data_dir=str(out / "data")), runs,
+                                f"round {r} episodes (beta {beta:g})")
+        collect_s = time.perf_counter() - start
+        files += [out / "data" / f"{key}.npz" for key, _ in runs]
+        student_path = out / "students" / f"round_{r}.npz"
+        start = time.perf_counter()
+        data_keys = [f.stem for f in files]
+        data = None  # this round's samples, if loaded (the safety fine-tuning reuses the last round's)
+        reused = resume and student_path.exists() and student_path.with_suffix(".json").exists()
+        if reused:
+            policy_, _, stats_, stored = read_student(student_path)  # trained before the interruption, if on this data
+            reused = stored["fit"].get("data") == data_keys
+            if reused:
+                policy, stats, fit = policy_, stats_, stored["fit"]
+        if not reused:
+            data = x, y = load_data(files, cfg.target)
+            stats = ObsStats.of(x)
+            fit = fit_student(policy, stats, x, y, cfg, seed=1000 * cfg.seed + r)
+            fit["samples"], fit["data"] = int(len(x)), data_keys
+            save_student(student_path, policy, spec, stats, {**meta, "name": "bc" if r == 0 else "dagger",
+                                                             "round": r, "fit": fit})
+        train_s = time.perf_counter() - start
+        if r in earlier and reused:
+            collect_s, train_s = earlier[r]["collect_wall_s"], earlier[r]["train_wall_s"]
+        student_sha = file_sha256(student_path)  # the next round's episodes load it by this name
+        for suffix in (".npz", ".json"):
+            shutil.copyfile(student_path.with_suffix(suffix), out / "data" / "students" / f"{student_sha}{suffix}")
+        record["rounds"].append({"round": r, "beta": beta, **fit, "collect_wall_s": collect_s,
+                                 "train_wall_s": train_s, "episodes": episodes})
+        bad = sum(e["summary"]["collisions"] > 0 or e["summary"]["obstacle_entries"] > 0 for e in episodes)
+        print(f"round {r}: beta {beta:g}, {fit['samples']} samples, loss {fit['train_loss']:.4f} (validation "
+              f"{fit['val_loss']:.4f}, label variance {fit['label_variance']:.4f}), {bad}/{len(episodes)} episodes "
+              f"with a collision; {collect_s:.0f} s of episodes, {train_s:.0f} s of training")
+        write_json(out / "distill.json", record)
+    if cfg.safety_steps > 0:
+        fit = safety_finetune(policy, stats, files, data, student_sha, cfg, sc, spec, meta, out, resume)
+        record["safety"] = fit
+        write_json(out / "distill.json", record)
+    return save_student(out / "student.npz", policy, spec, stats, {**meta, "fit": fit})
+
+
+def safety_finetune(policy: Any, stats: ObsStats, files: list[Path], data: tuple[np.ndarray, np.ndarray] | None,
+                    source_sha256: str, cfg: DistillConfig, sc: Any, spec: StudentSpec, meta: dict[str, Any],
+                    out: Path, resume: bool) -> dict[str, Any]:
+    """The final safety fine-tuning of ``policy`` (the last round's student, file hash ``source_sha256``, trained
+    in place) on the data of ``files`` (``data``: those samples if already loaded, else None) (:func:`fit_student`
+    with the robots' eq. 30), kept as ``OUT/students/safety.npz``; a resumed run reuses it if it was fitted on the
+    same data with the same settings. Its fit record."""
+    path = out / "students" / "safety.npz"
+    settings = {name: getattr(cfg, name) for name in ("safety_steps", "safety_loss", "safety_weight", "safety_radius",
+                                                      "safety_horizon", "safety_learning_rate", "target",
+                                                      "batch_size", "validation", "max_neighbours", "seed")}
+    wanted = {"data": [f.stem for f in files], "settings": settings, "source_sha256": source_sha256}
+    if resume and path.exists() and path.with_suffix(".json").exists():
+        policy_, _, _, stored = read_student(path)
+        if all(stored["fit"].get(key) == value for key, value in wanted.items()):
+            policy.load_state_dict(policy_.state_dict())
+            return stored["fit"]
+    start = time.perf_counter()
+    x, y = load_data(files, cfg.target) if data is None else data
+    model = make_dynamics("unicycle", sc.dt, sc.mass, sc.inertia, tuple(sc.u_max))
+    fit = fit_student(policy, stats, x, y, cfg, seed=1000 * cfg.seed + cfg.rounds, safety_model=model)
+    fit.update(samples=int(len(x)), wall_s=time.perf_counter() - start, **wanted)
+    save_student(path, policy, spec, stats, {**meta, "name": "dagger-safety", "fit": fit})
+    print(f"safety fine-tuning: loss {fit['train_loss']:.4f} (validation {fit['val_loss']:.4f}), {cfg.safety_loss} "
+          f"{fit['train_safety']:.2e} (validation {fit['val_safety']:.2e}); "
+          f"{fit['wall_s']:.0f} s")
+    return fit
