@@ -37,13 +37,14 @@ import numpy as np
 
 import flockenv
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json, write_npz
-from experiments.rollout import EpisodeRecord, add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
+from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
+from flockenv.metrics import SUMMARY_FIELDS
 from policies import registry
 from policies.registry import check_spec, make_policy, split_spec  # noqa: F401 - the scripts' names for them
+from policies.rollout import EpisodeRecord, run_episode
 
-TABLE_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "collisions", "obstacle_entries",
-              "wall_time_s")
+TABLE_KEYS = (*SUMMARY_FIELDS, "collisions", "obstacle_entries", "wall_time_s")
 """Table 1's columns, J_q_final, the RMS input, the collision counts (samples,
 :func:`flockenv.metrics.collision_counts`) and the wall time."""
 PAPER_TABLE_1 = {

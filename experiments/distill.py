@@ -43,7 +43,7 @@ from pathlib import Path
 
 import flockenv
 from experiments.io import output_dir
-from experiments.rollout import add_nldmpf_arguments, nldmpf_options
+from experiments.nldmpf_cli import add_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies.learning.distillation import (  # noqa: F401 - the script's names for the library's
     EVAL_SEEDS_BELOW,

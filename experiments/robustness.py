@@ -21,11 +21,12 @@ from typing import Any
 import numpy as np
 
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
-from experiments.rollout import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
+from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
 from policies.network import BernoulliLossNetwork, IdealNetwork, LossyDelayedNetwork, Network
 from policies.registry import make_env, make_policy
+from policies.rollout import run_episode
 
 
 def make_network(p: float, delay: int) -> Network:

@@ -24,11 +24,12 @@ from typing import Any
 import numpy as np
 
 from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
-from experiments.rollout import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options, run_episode
+from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies import NLDMPF, NLDMPFConfig
 from policies.nldmpf import SOLVERS, backend_for
 from policies.registry import make_env
+from policies.rollout import run_episode
 
 PAPER_JQ_FINAL = {1: 0.24, 3: 0.18, 10: 0.0, 100: 0.0}
 """J_q,final of Sec. 4.1 (N_SQP = 10 and 100 'converge to zero')."""

@@ -32,8 +32,7 @@ BLOCK_ROWS = 4096
 """A step handles the swarms in blocks of about this many robots (rows): the arrays of a block stay in cache."""
 SWARM_INFO_KEYS = ("t", "J_q", "d_a", "d_o", "n_edges", "connected", "centroid_to_target")
 """The swarm metrics (:meth:`SwarmCore.swarm_metrics`), in every agent's info."""
-SUMMARY_INFO_KEYS = tuple(f"summary_{name}" for name in
-                          ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final"))
+SUMMARY_INFO_KEYS = tuple(f"summary_{name}" for name in metrics.SUMMARY_FIELDS)
 """The :class:`~flockenv.metrics.EpisodeSummary` of the episode so far (Table 1's metrics at the last step)."""
 AGENT_INFO_KEYS = ("n_neighbours", "saturated", "saturation_count")
 """Per-agent entries of the info."""
@@ -41,6 +40,9 @@ REWARD_INFO_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
 """The reward terms of :class:`~flockenv.rewards.RewardConfig`, one key each (their sum is the reward)."""
 INFO_KEYS = SWARM_INFO_KEYS + SUMMARY_INFO_KEYS + AGENT_INFO_KEYS + REWARD_INFO_KEYS
 """Every key of ``infos="full"``, at every step and at reset: numbers only (bool, int or float)."""
+INFO_MODES = ("full", "minimal", "verbose")
+"""What the infos hold: "full" (:data:`INFO_KEYS`), "minimal" (the summary at the last step only) or "verbose"
+(full plus the neighbours' names; ``FlockingEnv`` only: a batched env's rows carry numbers)."""
 
 
 @dataclass

@@ -18,6 +18,7 @@ from flockenv.core import (
     ADAPTER_MAX_STEPS,
     AGENT_INFO_KEYS,
     INFO_KEYS,
+    INFO_MODES,
     REWARD_INFO_KEYS,
     SUMMARY_INFO_KEYS,
     SWARM_INFO_KEYS,
@@ -31,7 +32,6 @@ from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario, check_real
 from flockenv.settings import DTYPES, OBS_MODES
 
-INFO_MODES = ("full", "minimal", "verbose")
 _ROW_INFO_KEYS = AGENT_INFO_KEYS + REWARD_INFO_KEYS
 RESET_OPTIONS = ("initial_states",)
 """The keys ``reset(options=...)`` accepts."""

@@ -18,7 +18,7 @@ The env's infos, the experiments and the tests all use these definitions:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -222,6 +222,11 @@ class EpisodeSummary:
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
+
+
+SUMMARY_FIELDS = tuple(f.name for f in fields(EpisodeSummary) if f.name != "transient_skip")
+"""The metrics of an :class:`EpisodeSummary` (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final): the one list
+the env's ``summary_*`` infos, the training logs and the tables take their keys from."""
 
 
 def episode_summary(t: np.ndarray, states: np.ndarray, actions: np.ndarray, *, d: float, r_c: float,

@@ -89,8 +89,8 @@ def kdtree_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
     """:class:`Neighbours` of swarms ``q`` (B, N, 2) from a kd-tree per swarm: O(N log N) each.
 
     The edges are :func:`neighbour_pairs`' (what ``FlockingEnv`` uses); the K nearest
-    neighbours are taken from those edges (:func:`nearest_from_pairs`), which saves the second tree and
-    the k-NN query of :func:`~flockenv.geometry.nearest_neighbours` and gives the same lists.
+    neighbours are taken from those edges (:func:`nearest_from_pairs`), which saves a second tree and its
+    k-NN query and gives the same lists.
     """
     q = np.asarray(q, dtype=float)
     B, N, _ = q.shape
@@ -107,9 +107,8 @@ def nearest_from_pairs(n: int, i: np.ndarray, j: np.ndarray, dist: np.ndarray, k
                        ) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest neighbours (n, k) of each agent, nearest first, from all edges (i, j) with distances ``dist``.
 
-    The edges must be sorted by (i, j), as :func:`neighbour_pairs` gives them. Same result
-    as :func:`~flockenv.geometry.nearest_neighbours` for those edges (equal distances are ordered by j); -1 and
-    inf pad.
+    The edges must be sorted by (i, j), as :func:`neighbour_pairs` gives them. The lists of a k-NN query
+    restricted to those edges (equal distances are ordered by j); -1 and inf pad.
     """
     idx = np.full((n, k), -1, dtype=np.int64)
     nd = np.full((n, k), np.inf)

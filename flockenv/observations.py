@@ -29,9 +29,48 @@ TARGET_FEATURES = 4
 _NO_TARGET = np.zeros(2)  # what the kernels get for "no target" (they ignore it)
 
 
+@dataclass(frozen=True)
+class FlatLayout:
+    """Where each part of the flat observation (:func:`flat_observations`, ``obs_mode="flat"``) lies: the own
+    body features (2), K neighbours of :data:`NEIGHBOUR_FEATURES`, K_o beta-agents of :data:`OBSTACLE_FEATURES`
+    and the target's :data:`TARGET_FEATURES`, in that order. Within a neighbour's row: relative position
+    (``NB_POSITION``), relative velocity (``NB_VELOCITY``), spacing ``NB_SPACING``, mask ``NB_MASK``; all in
+    the robot's body frame. Works on numpy arrays and torch tensors alike (slices and reshapes)."""
+
+    max_neighbours: int
+    max_obstacles: int
+
+    OWN = slice(0, 2)
+    NB_POSITION = slice(0, 2)
+    NB_VELOCITY = slice(2, 4)
+    NB_SPACING = 4
+    NB_MASK = 5
+
+    @property
+    def neighbours(self) -> slice:
+        return slice(2, 2 + NEIGHBOUR_FEATURES * self.max_neighbours)
+
+    @property
+    def obstacles(self) -> slice:
+        start = self.neighbours.stop
+        return slice(start, start + OBSTACLE_FEATURES * self.max_obstacles)
+
+    @property
+    def target(self) -> slice:
+        return slice(self.obstacles.stop, self.obstacles.stop + TARGET_FEATURES)
+
+    @property
+    def size(self) -> int:
+        return self.target.stop
+
+    def neighbour_rows(self, obs):
+        """The neighbours' part of flat observations ``obs`` (..., D) as (..., K, NEIGHBOUR_FEATURES)."""
+        return obs[..., self.neighbours].reshape(*obs.shape[:-1], self.max_neighbours, NEIGHBOUR_FEATURES)
+
+
 def observation_size(max_neighbours: int, max_obstacles: int) -> int:
-    """Length of the flat observation: own state (2), K neighbours, K_o beta-agents, target."""
-    return 2 + NEIGHBOUR_FEATURES * max_neighbours + OBSTACLE_FEATURES * max_obstacles + TARGET_FEATURES
+    """Length of the flat observation: own state (2), K neighbours, K_o beta-agents, target (:class:`FlatLayout`)."""
+    return FlatLayout(max_neighbours, max_obstacles).size
 
 
 @dataclass(frozen=True)

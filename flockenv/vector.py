@@ -34,6 +34,7 @@ from flockenv.core import (
     ADAPTER_MAX_STEPS,
     AGENT_INFO_KEYS,
     BLOCK_ROWS,
+    INFO_MODES,
     REWARD_INFO_KEYS,
     SUMMARY_INFO_KEYS,
     SWARM_INFO_KEYS,
@@ -43,7 +44,8 @@ from flockenv.dynamics import Dynamics
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario
 
-INFO_MODES = ("minimal", "full")
+BATCHED_INFO_MODES = tuple(mode for mode in INFO_MODES if mode != "verbose")
+"""The :data:`~flockenv.core.INFO_MODES` of the batched env (no neighbour names)."""
 
 
 class BatchedFlockingEnv(VecEnv):
@@ -124,8 +126,8 @@ class BatchedFlockingEnv(VecEnv):
             raise ImportError("BatchedFlockingEnv needs stable-baselines3: pip install -e '.[rl]'")
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs}")
-        if infos not in INFO_MODES:
-            raise ValueError(f"infos must be one of {INFO_MODES}, got {infos!r}")
+        if infos not in BATCHED_INFO_MODES:
+            raise ValueError(f"infos must be one of {BATCHED_INFO_MODES}, got {infos!r}")
         for name in ("render_mode", "record_trajectory", "render_speed"):
             if env_kwargs.pop(name, None) not in (None, False):
                 raise ValueError(f"BatchedFlockingEnv has no {name}; use FlockingEnv({name}=...) for one swarm")

@@ -33,10 +33,11 @@ from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 from ray.tune.registry import register_env
 
 import flockenv
+from flockenv.metrics import SUMMARY_FIELDS
 
 ENV_NAME = "flockenv"
 POLICY = "shared"
-SUMMARY_KEYS = ("d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final")
+SUMMARY_KEYS = SUMMARY_FIELDS
 STAT_KEYS = ("iteration", "env_steps_sampled", "agent_steps_sampled", "episodes", "episode_return_mean",
              "return_per_robot_mean", "episode_len_mean", "total_loss", "policy_loss", "vf_loss", "entropy",
              *SUMMARY_KEYS, "time_s")

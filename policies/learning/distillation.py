@@ -51,7 +51,7 @@ import flockenv
 from flockenv import metrics
 from flockenv._atomic import write_json, write_npz
 from flockenv.dynamics import Unicycle, make_dynamics
-from flockenv.observations import NEIGHBOUR_FEATURES, observation_size
+from flockenv.observations import FlatLayout, observation_size
 from flockenv.scenarios import scaled_start_box
 from policies.nldmpf import backend_for
 from policies.registry import make_env, make_policy
@@ -278,10 +278,11 @@ def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, 
 
     high = torch.tensor(model.u_max, dtype=u.dtype, device=u.device)
     u = u - (u - torch.maximum(torch.minimum(u, high), -high)).detach()
-    v, omega = obs[:, 0], obs[:, 1]
-    nb = obs[:, 2:2 + NEIGHBOUR_FEATURES * max_neighbours].reshape(len(obs), max_neighbours, NEIGHBOUR_FEATURES)
-    p, mask = nb[..., :2], nb[..., 5]
-    nb_velocity = nb[..., 2:4] + torch.stack([v, torch.zeros_like(v)], dim=-1)[:, None]  # own (v, 0) + relative
+    layout = FlatLayout(max_neighbours, 0)  # (the own and neighbour parts do not depend on K_o)
+    v, omega = obs[:, 0], obs[:, 1]  # the own body features: (v, omega)
+    nb = layout.neighbour_rows(obs)
+    p, mask = nb[..., layout.NB_POSITION], nb[..., layout.NB_MASK]
+    nb_velocity = nb[..., layout.NB_VELOCITY] + torch.stack([v, torch.zeros_like(v)], dim=-1)[:, None]  # own + rel.
     qx, qy, psi = torch.zeros_like(v), torch.zeros_like(v), torch.zeros_like(v)
     total = torch.zeros_like(v)
     for k in range(1, horizon + 1):

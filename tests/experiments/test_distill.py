@@ -9,9 +9,9 @@ pytest.importorskip("stable_baselines3")
 
 import flockenv  # noqa: E402
 from experiments import compare, distill, train_rl  # noqa: E402
-from experiments.rollout import run_episode  # noqa: E402
 from flockenv.dynamics import make_dynamics  # noqa: E402
 from policies.learned import RandomPolicy, ZeroPolicy  # noqa: E402
+from policies.rollout import run_episode  # noqa: E402
 from policies.student import load_student  # noqa: E402
 
 SMALL = ["--scenario", "free_flocking", "--rounds", "4", "--episodes", "12", "--duration", "30", "--agents", "6", "10",

@@ -43,8 +43,8 @@ def test_gif_side_by_side_and_npz_round_trip(tmp_path):
     from PIL import Image
 
     from experiments.compare import save_trajectory
-    from experiments.rollout import run_episode
     from policies.olfati_saber import OlfatiSaber
+    from policies.rollout import run_episode
 
     env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", dtype="float64",
                                 dt=0.02, initial_states="paper",

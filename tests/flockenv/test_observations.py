@@ -85,3 +85,22 @@ def test_noisy_observations_match_a_reference_from_the_same_draws(obs_mode):
         look = lookahead_reference(q, sc.target_array, sc.d_l)
         ref += [*(rot @ (look - q)), np.linalg.norm(sc.target_array - q) / 100.0, 1.0]
         np.testing.assert_allclose(obs[agent], np.asarray(ref, dtype=np.float32), rtol=2e-6, atol=2e-6, err_msg=agent)
+
+
+def test_flat_layout_is_where_the_kernel_writes():
+    import flockenv
+    from flockenv.observations import FlatLayout, observation_size
+
+    env = flockenv.parallel_env(scenario="obstacles", n_agents=8, initial_states="random", max_neighbours=3,
+                                max_obstacles=2)
+    obs, _ = env.reset(seed=0)
+    x = np.stack(list(obs.values()))
+    layout = FlatLayout(3, 2)
+    assert layout.size == observation_size(3, 2) == x.shape[1]
+    nb = layout.neighbour_rows(x)
+    assert nb.shape == (8, 3, 6)
+    cols = env.unwrapped._core.neighbours().degree
+    np.testing.assert_array_equal(nb[..., layout.NB_MASK].sum(axis=1), np.minimum(cols, 3))  # one mask per neighbour
+    np.testing.assert_array_equal(x[:, layout.OWN], env.states[:, 3:5].astype(np.float32))  # (v, omega)
+    assert set(np.unique(x[:, layout.obstacles][:, 3::4])) <= {0.0, 1.0}  # the beta-agents' masks
+    assert x[0, layout.target][3] == 1.0  # the target's mask (the obstacle scenario has one)

@@ -42,4 +42,5 @@ def test_save_student_round_trips(tmp_path):
     assert copy.suffix == ".npz" and copy.with_suffix(".json").exists()
     assert load_student(copy).name == "copy"
     x = np.zeros((3, spec.obs_dim), dtype=np.float32)
-    np.testing.assert_array_equal(load_student(copy).act_batch(x), load_student(tmp_path / "run" / "student").act_batch(x))
+    original = load_student(tmp_path / "run" / "student")
+    np.testing.assert_array_equal(load_student(copy).act_batch(x), original.act_batch(x))

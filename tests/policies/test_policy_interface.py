@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import flockenv
-from experiments.rollout import run_episode
 from policies import NLDMPF, OlfatiSaber
 from policies.learned import RandomPolicy, ZeroPolicy, pretrained
+from policies.rollout import run_episode
 
 POLICIES = {
     "nldmpf": (lambda: NLDMPF.from_paper("obstacles"), {}),

@@ -80,8 +80,8 @@ def test_compare_names_two_copies_of_one_policy_apart(tmp_path):
 def test_the_shipped_students_meet_their_targets_from_the_paper_starts():
     """The README's rows of ``distilled`` against issue 15's targets from the paper's starts (measured:
     obstacles 5.78 / 4.60 / 88.2 s, free flocking J_q,final 0.001); each run takes a few seconds."""
-    from experiments.rollout import run_episode
     from policies.learned import PRETRAINED, pretrained
+    from policies.rollout import run_episode
 
     assert PRETRAINED == ("obstacles", "free_flocking")
     for scenario in PRETRAINED:

@@ -1,8 +1,17 @@
-"""Run one policy on one env for one episode, recording what the experiments need."""
+"""Run one policy on one env for one episode, recording what the experiments need (trajectory, Table 1's metrics,
+collision counts, controller statistics, timing).
+
+    >>> from policies.registry import make_env, make_policy
+    >>> from policies.rollout import run_episode
+    >>> policy = make_policy("olfati-saber")
+    >>> record = run_episode(make_env(policy, initial_states="paper", duration=20.0), policy, seed=0)
+    >>> record.summary["min_d_o"]  # doctest: +SKIP
+"""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,7 +45,9 @@ class EpisodeRecord:
 
 def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool = True,
                 desc: str | None = None, options: dict | None = None,
-                safety_radius: float = metrics.SAFETY_RADIUS) -> EpisodeRecord:
+                safety_radius: float = metrics.SAFETY_RADIUS,
+                on_step: Callable[[dict[str, Any], dict[str, float], dict[str, dict]], None] | None = None
+                ) -> EpisodeRecord:
     """Reset ``env`` and ``policy`` and step until every agent is done.
 
     The record's summary is the env's episode summary plus the collision counts of the trajectory
@@ -45,7 +56,8 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
     The policy's per-agent diagnostics (``policy.info``, e.g. QP failures) are merged
     into the step's infos under ``"controller"`` and their counts summed in the record. On an unwrapped env
     the policy reads the observations as columns (``act_batch(env.observation_columns(), env.agents)``: the
-    same numbers as ``act(observations)``, without splitting and re-stacking them per agent).
+    same numbers as ``act(observations)``, without splitting and re-stacking them per agent). ``on_step``:
+    called after every step with that step's actions, rewards and infos (e.g. to log a series).
     """
     observations, infos = env.reset(seed=seed, options=options)
     policy.reset(env)
@@ -73,6 +85,8 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
                 for key, value in info.items():
                     if isinstance(value, (bool, int, np.integer, np.bool_)):
                         counts[key] = counts.get(key, 0) + int(value)
+            if on_step is not None:
+                on_step(actions, rewards, infos)
             bar.update(1)
     wall = time.perf_counter() - start
     t, states, actions_log = base.trajectory()
@@ -82,35 +96,3 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
     stats = policy.stats() if hasattr(policy, "stats") else {}
     return EpisodeRecord(getattr(policy, "name", type(policy).__name__), t, states, actions_log, summary, stats,
                          wall, np.asarray(act_times), total_reward, counts)
-
-
-def add_nldmpf_arguments(parser: Any) -> None:
-    """``--qp-solver`` and ``--nldmpf-workers`` of every script that runs NLDMPF (``NLDMPFConfig.qp_solver``,
-    ``.workers``); :func:`nldmpf_options` reads them."""
-    from policies.sqp import QP_SOLVERS
-
-    parser.add_argument("--qp-solver", default="clarabel", choices=QP_SOLVERS,
-                        help="how NLDMPF solves its QPs: clarabel (default; each agent's QP as written in cvxpy, by "
-                             "Clarabel) or batched (every agent's QP condensed and solved in one compiled call, 6-10x "
-                             "faster end to end); the original solver's rows always use clarabel")
-    parser.add_argument("--nldmpf-workers", type=int, default=1, metavar="N",
-                        help="threads of the batched backend's compiled kernels (default 1; the same results with any "
-                             "N; worth it for hundreds of robots, not in a sweep that already uses every core)")
-
-
-def nldmpf_options(args: Any) -> dict[str, Any]:
-    """The NLDMPF backend options (``policies.nldmpf.BACKEND_OPTIONS``) the command line chose, the defaults left out
-    (so that the settings of runs and sweeps from before these options existed stay the same); checked."""
-    from policies.nldmpf import backend_for
-
-    options = {"qp_solver": args.qp_solver, "workers": args.nldmpf_workers}
-    options = {k: v for k, v in options.items() if v != {"qp_solver": "clarabel", "workers": 1}[k]}
-    return backend_for("exact", options)
-
-
-def check_nldmpf_arguments(parser: Any, args: Any) -> None:
-    """``parser.error`` naming the problem if ``--qp-solver`` and ``--nldmpf-workers`` do not go together."""
-    try:
-        nldmpf_options(args)
-    except ValueError as err:
-        parser.error(str(err).replace("workers=", "--nldmpf-workers ").replace("qp_solver=", "--qp-solver "))
