@@ -95,15 +95,43 @@ def table_row(name: str, record: EpisodeRecord) -> dict[str, Any]:
 def run_policies(specs: list[str], scenario: str, initial_states: str, duration: float | None,
                  transient_skip: float, seed: int, progress: bool, min_separation: float | None = None,
                  nldmpf: dict[str, Any] | None = None) -> list[tuple[str, EpisodeRecord, Any]]:
+    policies = [make_policy(spec, scenario, nldmpf) for spec in specs]
     runs = []
-    for spec in specs:
-        policy = make_policy(spec, scenario, nldmpf)
+    for name, policy in zip(unique_row_names([p.name for p in policies]), policies, strict=True):
         env = make_env(policy, scenario, initial_states, duration, transient_skip, min_separation)
-        record = run_episode(env, policy, seed=seed, progress=progress, desc=policy.name)
-        names = [r[0] for r in runs]
-        name = policy.name if policy.name not in names else f"{policy.name}_{names.count(policy.name) + 1}"
+        record = run_episode(env, policy, seed=seed, progress=progress, desc=name)
         runs.append((name, record, env))  # two models of one algorithm keep separate files
     return runs
+
+
+def unique_row_names(names: list[str]) -> list[str]:
+    """The rows' names of one comparison: a repeated name gets ``_2``, ``_3``, ... (never a name another row has);
+    ``ValueError`` if two rows would share a file name (:func:`check_file_names`). Checked before any run."""
+    taken, last, out = set(names), {}, []
+    for name in names:
+        if name not in last:
+            last[name] = 1
+            out.append(name)
+            continue
+        k = last[name]
+        while f"{name}_{k}" in taken or k == 1:
+            k += 1
+        last[name] = k
+        taken.add(f"{name}_{k}")
+        out.append(f"{name}_{k}")
+    check_file_names(out)
+    return out
+
+
+def check_file_names(names: list[str]) -> None:
+    """``ValueError`` if two of ``names`` give one file name (:func:`_file_safe`: ``"a b"`` and ``"a_b"``)."""
+    by_file: dict[str, list[str]] = {}
+    for name in names:
+        by_file.setdefault(_file_safe(name), []).append(name)
+    clash = next((group for group in by_file.values() if len(group) > 1), None)
+    if clash:
+        raise ValueError(f"policy names {clash} would share the file name {_file_safe(clash[0])!r}: name them "
+                         "apart (NAME=SPEC)")
 
 
 def format_value(v: Any) -> str:
@@ -224,10 +252,15 @@ def perturbed_initial_states(scenario: str, sigma: float, seed: int) -> np.ndarr
 
 def monte_carlo_run(spec: str, scenario: str, seed: int, duration: float | None, transient_skip: float,
                     perturb_m: float | None, min_separation: float | None = None,
-                    nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
+                    nldmpf: dict[str, Any] | None = None, model_sha256: dict[str, str] | None = None
+                    ) -> dict[str, Any]:
     """One run of the Monte Carlo study: the policy ``spec`` from the random initial states of ``seed`` (at least
     ``min_separation`` apart, if given; or, with ``perturb_m``, the paper's perturbed by
-    :func:`perturbed_initial_states`); its Table 1 row. ``nldmpf``: NLDMPF's backend options."""
+    :func:`perturbed_initial_states`); its Table 1 row. ``nldmpf``: NLDMPF's backend options. ``model_sha256``:
+    the content of the model files the sweep was started with (:func:`model_files_sha256`), checked first."""
+    if model_sha256 is not None and model_files_sha256(spec) != model_sha256:
+        raise ValueError(f"the model files of {spec!r} changed since the sweep started: rerun it or resume it with "
+                         "the same files")
     policy = make_policy(spec, scenario, nldmpf)
     start = "random" if perturb_m is None else perturbed_initial_states(scenario, perturb_m, seed)
     env = make_env(policy, scenario, start, duration, transient_skip, min_separation)
@@ -254,12 +287,16 @@ def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float |
     twice = sorted({name for name in names if names.count(name) > 1})
     if twice:
         raise ValueError(f"policies {twice} appear more than once: name each one, NAME=SPEC")
+    check_file_names(names)
     for spec, name in zip(specs, names, strict=True):
+        model = model_files_sha256(spec)
         for seed in range(n_seeds):
             settings = {"spec": spec, "scenario": scenario, "seed": seed, "duration": duration,
                         "transient_skip": transient_skip, "perturb_m": perturb, "min_separation": min_separation}
             if nldmpf:  # (absent by default, as in sweeps written before the backends: those still resume)
                 settings["nldmpf"] = dict(nldmpf)
+            if model:  # a model given by its path: its content, so that a resume never mixes two models
+                settings["model_sha256"] = model
             runs.append(Run(f"{_file_safe(name)}_seed{seed}", settings))
     folder = out / ("perturbed" if perturb is not None else "seeds")
     results = run_sweep(monte_carlo_run, runs, folder, workers=workers, address=address, resume=resume,
@@ -277,6 +314,22 @@ def monte_carlo(specs: list[str], scenario: str, n_seeds: int, duration: float |
                          "ci95_high": high, "min": float(finite.min()) if len(finite) else float("nan"),
                          "max": float(finite.max()) if len(finite) else float("nan"), "n": int(len(finite))})
     return rows
+
+
+def model_files_sha256(spec: str) -> dict[str, str] | None:
+    """The SHA-256 of each file a spec given by its path loads (an SB3 zip with its config and statistics,
+    :meth:`policies.learned.SB3Policy.files`; a student's ``.npz`` and ``.json``); None for a policy by name."""
+    from policies.learned import SB3Policy
+    from policies.registry import POLICY_NAMES
+    from policies.student import file_sha256
+
+    path = split_spec(spec)[1]
+    if path in POLICY_NAMES or not Path(path).exists():
+        return None
+    path = Path(path)
+    files = [path.with_suffix(".npz"), path.with_suffix(".json")] if path.suffix in (".npz", ".json") else \
+        SB3Policy.files(path)
+    return {f.name: file_sha256(f) for f in files if f.is_file()}
 
 
 def _file_safe(name: str) -> str:

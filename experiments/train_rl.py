@@ -33,7 +33,6 @@ import csv
 import inspect
 import json
 import re
-import shutil
 import textwrap
 import types
 import typing
@@ -43,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import flockenv
-from experiments.io import output_dir, write_csv
+from experiments.io import output_dir, remove_written, write_csv
 from experiments.learning_curves import learning_curves, seed_table, write_learning_curves
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies.learning.rl import (  # noqa: F401 - the script's names for the library's
@@ -138,13 +137,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def train_seed(config: dict[str, Any], root: str) -> dict[str, Any]:
     """One run of a ``--seeds`` sweep: :func:`train` with the :class:`TrainConfig` fields ``config`` into
-    ``ROOT/seed_S`` (emptied first: an interrupted attempt leaves nothing behind); returns the seed, the
-    training record and final comparison of its ``config.json`` and its evaluations (``eval.csv``)."""
+    ``ROOT/seed_S`` (first removing what an interrupted attempt wrote, as the manifest lists it); returns the
+    seed, the training record and final comparison of its ``config.json`` and its evaluations (``eval.csv``)."""
     cfg = TrainConfig(**config)
     folder = Path(root) / f"seed_{cfg.seed}"
-    if folder.exists():
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True)
+    remove_written(root, under=folder.name)  # what an interrupted attempt wrote (the manifest's files only)
+    folder.mkdir(parents=True, exist_ok=True)
     train(cfg, folder)
     record = json.loads((folder / "config.json").read_text())
     evaluations = []

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from flockenv import metrics
+from flockenv._atomic import register
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,7 @@ def write_animation(runs: list[Trajectory], path: str | Path, fps: float = 15.0,
         if kind == ".gif":
             _save_gif(frames, tmp, delay_cs)
         tmp.replace(path)
+        register(path)  # listed in its output folder's manifest, if it is in one
     except BaseException:
         tmp.unlink(missing_ok=True)  # never leave a partial file behind
         raise

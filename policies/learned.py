@@ -118,6 +118,16 @@ class SB3Policy(FlockingPolicy):
         policy.path = path
         return policy
 
+    @staticmethod
+    def files(path: str | Path) -> list[Path]:
+        """The files :meth:`load` reads for ``path``: the zip, and its config.json and VecNormalize statistics
+        where they are (e.g. to identify a model by its content)."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / "model.zip"
+        found = [_find_beside(path, ["config.json"], run_folder=True), _find_beside(path, _stats_candidates(path))]
+        return [path, *(f for f in found if f is not None)]
+
     @property
     def dt(self) -> float | None:
         dt = self.config.get("dt")

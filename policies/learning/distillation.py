@@ -49,7 +49,7 @@ import numpy as np
 
 import flockenv
 from flockenv import metrics
-from flockenv._atomic import write_json, write_npz
+from flockenv._atomic import replaced_atomically, write_json, write_npz
 from flockenv.dynamics import Unicycle, make_dynamics
 from flockenv.observations import FlatLayout, observation_size
 from flockenv.scenarios import scaled_start_box
@@ -427,7 +427,9 @@ def distill(cfg: DistillConfig, out: str | Path, map_episodes: EpisodeMapper = r
             collect_s, train_s = earlier[r]["collect_wall_s"], earlier[r]["train_wall_s"]
         student_sha = file_sha256(student_path)  # the next round's episodes load it by this name
         for suffix in (".npz", ".json"):
-            shutil.copyfile(student_path.with_suffix(suffix), out / "data" / "students" / f"{student_sha}{suffix}")
+            copy = out / "data" / "students" / f"{student_sha}{suffix}"
+            with replaced_atomically(copy, suffix) as tmp:
+                shutil.copyfile(student_path.with_suffix(suffix), tmp)
         record["rounds"].append({"round": r, "beta": beta, **fit, "collect_wall_s": collect_s,
                                  "train_wall_s": train_s, "episodes": episodes})
         bad = sum(e["summary"]["collisions"] > 0 or e["summary"]["obstacle_entries"] > 0 for e in episodes)

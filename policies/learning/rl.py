@@ -28,7 +28,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
 import flockenv
-from flockenv._atomic import write_json
+from flockenv._atomic import register, replaced_atomically, write_json
 from flockenv.metrics import SUMMARY_FIELDS
 from flockenv.rewards import RewardConfig
 from flockenv.vector import BatchedFlockingEnv
@@ -347,6 +347,8 @@ class FlockingEvalCallback(BaseCallback):
                 self.logger.record(f"eval/{key}", value)
         self.results.append(result)
         new = not self.csv_path.exists()
+        if new:
+            register(self.csv_path)  # appended row by row, not replaced: its output folder's manifest lists it
         with open(self.csv_path, "a", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=list(result))
             if new:
@@ -354,9 +356,9 @@ class FlockingEvalCallback(BaseCallback):
             writer.writerow(result)
         if result["mean_reward"] > self.best:
             self.best = result["mean_reward"]
-            self.model.save(self.out / "best_model.zip")
+            save_model(self.model, self.out / "best_model.zip")
             if normalizer is not None:
-                normalizer.save(str(self.out / "best_model_vecnormalize.pkl"))
+                save_model(normalizer, self.out / "best_model_vecnormalize.pkl")
         return result
 
 
@@ -376,6 +378,14 @@ class LinearSchedule:
 
     def __call__(self, progress_remaining: float) -> float:
         return self.initial * max(0.0, 1.0 - (1.0 - progress_remaining) * self.end_fraction)
+
+
+def save_model(obj: Any, path: Path) -> Path:
+    """``obj.save`` (an SB3 model's zip, a ``VecNormalize`` pickle) atomically: into a temp file beside ``path``,
+    renamed onto it once complete (a full disk or a kill never leaves a truncated model)."""
+    with replaced_atomically(path, path.suffix) as tmp:
+        obj.save(tmp)
+    return path
 
 
 def make_model(cfg: TrainConfig, venv: VecNormalize, tensorboard_log: str | None) -> Any:
@@ -455,6 +465,10 @@ def train(cfg: TrainConfig, out: str | Path) -> Path:
     config = _run_config(cfg, full_kwargs)
     write_json(out / "config.json", config)
     formats = ["csv"] + (["stdout"] if cfg.verbose else []) + (["tensorboard"] if tensorboard_log else [])
+    register(out / "progress.csv")  # what SB3 writes itself, listed in the output folder's manifest
+    for folder, used in (("checkpoints", cfg.checkpoint_freq > 0), ("tensorboard", tensorboard_log is not None)):
+        if used:
+            register(out / folder, folder=True)
     logger = configure(str(out), formats)
     evaluation = FlockingEvalCallback(full_kwargs, out, cfg.eval_freq, cfg.eval_episodes, seed=10_000 + cfg.seed)
     start = time.perf_counter()
@@ -463,8 +477,8 @@ def train(cfg: TrainConfig, out: str | Path) -> Path:
     if cfg.eval_freq > 0:
         evaluation.evaluate()
     model_path = out / "model.zip"
-    model.save(model_path)
-    venv.save(str(out / "vecnormalize.pkl"))
+    save_model(model, model_path)
+    save_model(venv, out / "vecnormalize.pkl")
     config["training"] = {"wall_time_s": wall, "timesteps": int(model.num_timesteps),
                           "timesteps_per_s": model.num_timesteps / wall,
                           "final_eval": evaluation.results[-1] if evaluation.results else None}

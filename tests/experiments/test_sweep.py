@@ -8,7 +8,7 @@ import stat
 import pytest
 
 from experiments import compare, robustness
-from experiments.io import CLAIM_FILE, output_dir, write_json
+from experiments.io import PROJECT_FILES, output_dir, write_json
 from experiments.sweep import Run, run_sweep, settings_difference
 
 CALLS = []
@@ -103,10 +103,13 @@ def test_output_folders_are_claimed_by_one_run_each(tmp_path, capsys):
     second = output_dir(tmp_path / "out")  # started while the first one is still empty
     assert first == tmp_path / "out" and second == tmp_path / "out_2"
     write_json(first / "summary.json", {"a": 1})
-    (first / "stale.png").write_bytes(b"old")
-    assert output_dir(tmp_path / "out", resume=True) == first and (first / "stale.png").exists()
+    (first / "runs").mkdir()
+    write_json(first / "runs" / "a.json", {"a": 2})
+    (first / "notebook.ipynb").write_text("{}")  # a user's file, beside the results
+    assert output_dir(tmp_path / "out", resume=True) == first and (first / "summary.json").exists()
     assert output_dir(tmp_path / "out", force=True) == first
-    assert sorted(p.name for p in first.iterdir()) == [CLAIM_FILE]  # emptied: no stale file left
+    left = sorted(p.name for p in first.iterdir() if p.name not in PROJECT_FILES)
+    assert left == ["notebook.ipynb"]  # every file the project wrote removed (runs/ too), the user's kept
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "thesis.tex").write_text("precious")
@@ -253,10 +256,13 @@ def test_rl_seeds_are_a_sweep_the_same_on_ray_with_learning_curves(tmp_path, cap
     assert curves[0].startswith("label,timesteps,seeds,mean_reward_mean,mean_reward_std") and len(curves) == 5
     assert (one / "learning_curves.png").stat().st_size > 0 and (one / "seeds.csv").exists()
     (one / "runs" / "seed_1.json").unlink()  # seed 1 was cut off: its folder is trained again from scratch
-    (one / "seed_1" / "stale.txt").write_text("from the interrupted attempt")
+    write_json(one / "seed_1" / "stale.json", {"from": "the interrupted attempt"})  # the project's: removed
+    (one / "seed_1" / "notes.txt").write_text("a user's")  # not the project's: kept
     assert train_rl.main([*TINY_RL, "--seeds", "0", "1", "--resume", "--out", str(one)]) == one
     again = json.loads((one / "runs" / "seed_1.json").read_text())["result"]
-    assert again["eval"] == results[0][1]["eval"] and not (one / "seed_1" / "stale.txt").exists()
+    assert again["eval"] == results[0][1]["eval"] and not (one / "seed_1" / "stale.json").exists()
+    assert (one / "seed_1" / "notes.txt").exists()
+    assert len((one / "seed_1" / "eval.csv").read_text().splitlines()) == 1 + 4  # no row of the first attempt
     with pytest.raises(SystemExit):
         train_rl.main([*TINY_RL, "--workers", "2", "--out", str(tmp_path / "bad")])
     assert "give --seeds" in capsys.readouterr().err

@@ -1,0 +1,144 @@
+"""Output folders: claimed only when new or empty, resumed or forced only when the project made them, --force
+removing only what the manifest lists, one run at a time (a lock naming its owner), every write atomic."""
+
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from experiments import compare
+from experiments.io import CLAIM_FILE, LOCK_FILE, MANIFEST_FILE, output_dir, write_csv, write_json, write_npz
+from flockenv._atomic import register, remove_written, written_paths
+
+
+def test_resume_and_force_refuse_a_folder_the_project_did_not_make(tmp_path):
+    mine = tmp_path / "thesis"
+    mine.mkdir()
+    (mine / "chapter.tex").write_text("precious")
+    for flags in ({"resume": True}, {"force": True}):
+        with pytest.raises(ValueError, match="is not one"):
+            output_dir(mine, **flags)
+        assert sorted(p.name for p in mine.iterdir()) == ["chapter.tex"]  # not even a marker written
+    assert output_dir(mine) == tmp_path / "thesis_2"  # a new folder beside it instead
+    with pytest.raises(ValueError, match="is a file"):
+        output_dir(mine / "chapter.tex", resume=True)
+
+
+def test_force_removes_only_what_the_manifest_lists(tmp_path):
+    out = output_dir(tmp_path / "run")
+    (out / "runs").mkdir()
+    write_json(out / "summary.json", {"a": 1})
+    write_csv(out / "table.csv", [{"a": 1}])
+    write_npz(out / "runs" / "trajectory.npz", x=np.zeros(3))
+    (out / "runs" / "my_notes.txt").write_text("mine")  # the user's, inside a folder of results
+    (out / "plot_by_hand.png").write_bytes(b"mine too")
+    assert written_paths(out) == ["summary.json", "table.csv", "runs/trajectory.npz"]
+    assert output_dir(tmp_path / "run", force=True) == out
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.name not in (CLAIM_FILE, MANIFEST_FILE,
+                                                                                     LOCK_FILE))
+    assert left == ["plot_by_hand.png", "runs", "runs/my_notes.txt"]
+    assert written_paths(out) == []
+    write_json(out / "runs" / "new.json", {})
+    assert remove_written(out, under="runs") == [out / "runs" / "new.json"]
+    assert (out / "runs" / "my_notes.txt").exists()
+
+
+def test_force_refuses_a_folder_without_a_manifest(tmp_path):
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / CLAIM_FILE).write_text("123\n")  # an output folder of an older version: no manifest
+    (old / "summary.json").write_text("{}")
+    with pytest.raises(ValueError, match="manifest"):
+        output_dir(old, force=True)
+    assert (old / "summary.json").exists()
+    assert output_dir(old, resume=True) == old  # resuming it is fine (nothing is removed)
+
+
+def test_nothing_is_registered_outside_an_output_folder(tmp_path):
+    write_json(tmp_path / "loose.json", {})
+    register(tmp_path / "loose.json")
+    assert not (tmp_path / MANIFEST_FILE).exists()
+
+
+def test_a_second_run_on_a_locked_folder_fails_at_once_naming_the_first(tmp_path):
+    folder = tmp_path / "busy"
+    holder = textwrap.dedent(f"""
+        import sys, time
+        from experiments.io import output_dir
+        output_dir({str(folder)!r}, resume=True)
+        print("locked", flush=True)
+        time.sleep(30)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", holder], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        start = time.perf_counter()
+        with pytest.raises(ValueError, match=rf"in use by a run that is still going \(pid {proc.pid} "):
+            output_dir(folder, resume=True)
+        assert time.perf_counter() - start < 5
+    finally:
+        proc.kill()
+        proc.wait()
+    assert output_dir(folder, resume=True) == folder  # the lock died with its holder
+    assert output_dir(folder, resume=True) == folder  # and this process may claim it again
+
+
+def test_a_failed_model_save_leaves_no_file(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from policies.learning.rl import save_model
+
+    class Breaks:
+        def save(self, path):
+            with open(path, "wb") as fh:
+                fh.write(b"half a model")
+            raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="No space"):
+        save_model(Breaks(), tmp_path / "model.zip")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_compare_force_keeps_a_users_file_and_removes_the_old_results(tmp_path):
+    argv = ["--policies", "olfati-saber", "--scenario", "free_flocking", "--duration", "2", "--no-progress",
+            "--out", str(tmp_path / "cmp")]
+    out = compare.main(argv)
+    written = set(written_paths(out))
+    assert {"summary.json", "table.csv", "fig3_distances.png", "fig4_trajectories.png"} <= written
+    (out / "analysis.ipynb").write_text("{}")
+    (out / "trajectory_olfati-saber.npz").unlink()  # a result the user removed: --force does not mind
+    assert compare.main([*argv, "--force"]) == out
+    assert (out / "analysis.ipynb").read_text() == "{}"
+    assert set(written_paths(out)) == written
+
+
+def test_row_names_never_repeat_a_chosen_name_nor_share_a_file():
+    assert compare.unique_row_names(["a", "a", "a_2"]) == ["a", "a_3", "a_2"]
+    assert compare.unique_row_names(["ppo", "ppo", "ppo"]) == ["ppo", "ppo_2", "ppo_3"]
+    with pytest.raises(ValueError, match="would share the file name 'a_b'"):
+        compare.unique_row_names(["a b", "a_b"])
+    with pytest.raises(ValueError, match="share the file name"):
+        compare.check_file_names(["x/y", "x_y"])
+
+
+def test_a_resume_with_a_changed_model_file_is_refused(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    import shutil
+    from importlib import resources
+
+    shipped = resources.files("policies").joinpath("data")
+    for suffix in (".npz", ".json"):
+        shutil.copyfile(shipped / f"distilled_free_flocking{suffix}", tmp_path / f"student{suffix}")
+    student = str(tmp_path / "student.npz")
+    argv = ["--policies", student, "--scenario", "free_flocking", "--seeds", "1", "--duration", "2",
+            "--no-progress", "--out", str(tmp_path / "mc")]
+    out = compare.main(argv)
+    assert compare.main([*argv, "--resume"]) == out  # the same file: resumed
+    weights = dict(np.load(tmp_path / "student.npz"))
+    first = next(k for k in weights if k.startswith("param/"))
+    weights[first] = weights[first] + 1e-3  # another model under the same name and path
+    np.savez(tmp_path / "student.npz", **weights)
+    with pytest.raises(ValueError, match="model_sha256"):
+        compare.main([*argv, "--resume"])
