@@ -13,6 +13,7 @@ import numpy as np
 
 from flockenv import _kernels
 from flockenv.geometry import sigma_map_scalar
+from flockenv.validation import boolean, real
 
 if TYPE_CHECKING:
     from flockenv.dynamics import Dynamics
@@ -48,9 +49,8 @@ class RewardConfig:
     def __post_init__(self) -> None:
         for name in ("lattice", "isolation", "goal", "progress", "alignment", "obstacle", "effort",
                      "collision", "collision_radius"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"reward weight {name} must be finite and >= 0, got {value}")
+            real(f"reward weight {name}", getattr(self, name), nonnegative=True)
+        boolean("terminate_on_collision", self.terminate_on_collision)
 
 
 INPUT_WEIGHTS = np.array([0.2, 0.1])

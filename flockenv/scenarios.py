@@ -19,6 +19,8 @@ from importlib import resources
 
 import numpy as np
 
+from flockenv.validation import check_real
+
 PAPER_OBSTACLES = ((35.0, 35.0, 6.0), (60.0, 35.0, 3.0), (30.0, 60.0, 2.0),
                    (55.0, 55.0, 1.0), (75.0, 45.0, 2.0), (15.0, 45.0, 1.0))
 """Obstacle centres and radii (x, y, r) [m] of Sec. 4.2."""
@@ -126,13 +128,6 @@ class Scenario:
         if "n_agents" in overrides and overrides["n_agents"] != self.n_agents:
             overrides.setdefault("paper_states", None)
         return replace(self, **overrides)
-
-
-def check_real(name: str, value: object) -> float:
-    """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
-    return float(value)
 
 
 def _pair(name: str, value: object) -> np.ndarray:

@@ -9,7 +9,6 @@ spaces (:func:`observation_space`, :func:`action_space`, :func:`state_space`) co
 from __future__ import annotations
 
 import functools
-import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +21,7 @@ from flockenv.neighbours import choose_neighbour_search
 from flockenv.observations import observation_size
 from flockenv.rewards import RewardConfig
 from flockenv.scenarios import Scenario, check_real, make_scenario
+from flockenv.validation import integer as count
 
 OBS_MODES = ("flat", "local")
 DTYPES = ("float32", "float64")
@@ -126,15 +126,6 @@ def _observation_slots(sc: Scenario, obs_mode: str, max_neighbours: int | None,
     least = 0 if flat else 1
     return (default_k if max_neighbours is None else count("max_neighbours", max_neighbours, least),
             default_ko if max_obstacles is None else count("max_obstacles", max_obstacles, least))
-
-
-def count(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``; ``ValueError`` naming ``name`` for a fraction, a bool or a string."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not float(value).is_integer():
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def float_dtype(dtype: Any) -> np.dtype:

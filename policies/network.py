@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from flockenv.neighbours import neighbour_pairs
+from flockenv.validation import integer, optional_real, real
 
 
 @dataclass(frozen=True)
@@ -42,8 +43,7 @@ class Network:
     """Delivers the messages of one step; loss and delay are left to subclasses."""
 
     def __init__(self, comm_range: float | None = None) -> None:
-        if comm_range is not None and not comm_range > 0:
-            raise ValueError(f"comm_range must be positive or None, got {comm_range}")
+        optional_real("comm_range", comm_range, positive=True)
         self.comm_range = comm_range
         """Range [m] within which a message arrives; None = the scenario's r_c."""
         self._range = comm_range if comm_range is not None else np.inf
@@ -145,9 +145,7 @@ class BernoulliLossNetwork(Network):
 
     def __init__(self, p: float, comm_range: float | None = None) -> None:
         super().__init__(comm_range)
-        if not 0.0 <= p <= 1.0:
-            raise ValueError(f"loss probability p must be in [0, 1], got {p}")
-        self.p = float(p)
+        self.p = real("loss probability p", p, low=0.0, high=1.0)
 
     def dropped(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:
         return self.rng.random(len(receivers)) < self.p
@@ -166,8 +164,7 @@ class BurstyLossNetwork(Network):
         super().__init__(comm_range)
         for name, v in (("p_bad", p_bad), ("p_recover", p_recover), ("loss_good", loss_good),
                         ("loss_bad", loss_bad)):
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {v}")
+            real(name, v, low=0.0, high=1.0)
         self.p_bad, self.p_recover = float(p_bad), float(p_recover)
         self.loss_good, self.loss_bad = float(loss_good), float(loss_bad)
         self._bad: dict[tuple[int, int], bool] = {}
@@ -197,10 +194,9 @@ class DelayedNetwork(Network):
 
     def __init__(self, delay: int, max_delay: int | None = None, comm_range: float | None = None) -> None:
         super().__init__(comm_range)
-        if int(delay) != delay or delay < 0:
-            raise ValueError(f"delay must be a non-negative integer, got {delay}")
-        if max_delay is not None and (int(max_delay) != max_delay or max_delay < delay):
-            raise ValueError(f"max_delay must be an integer >= delay, got {max_delay}")
+        integer("delay", delay, 0)
+        if max_delay is not None:
+            integer("max_delay", max_delay, int(delay))
         self.delay, self.max_delay = int(delay), None if max_delay is None else int(max_delay)
 
     def delays(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:
@@ -214,8 +210,7 @@ class LossyDelayedNetwork(BernoulliLossNetwork):
 
     def __init__(self, p: float, delay: int, comm_range: float | None = None) -> None:
         super().__init__(p, comm_range)
-        if int(delay) != delay or delay < 0:
-            raise ValueError(f"delay must be a non-negative integer, got {delay}")
+        integer("delay", delay, 0)
         self.delay = int(delay)
 
     def delays(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:

@@ -31,6 +31,7 @@ import numpy as np
 
 from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
+from flockenv.validation import integer, optional_real, real
 from policies.base import FlockingPolicy, check_startup, neighbours_known
 from policies.network import IdealNetwork, Network
 from policies.ocp import CostWeights, Iterate, LocalProblems, NLDMPFProblem
@@ -99,14 +100,16 @@ class NLDMPFConfig:
 
     def __post_init__(self) -> None:
         check_startup(self.startup)
+        if not isinstance(self.weights, CostWeights) or not isinstance(self.sqp, SQPSettings):
+            raise ValueError(f"weights must be a CostWeights and sqp an SQPSettings, got "
+                             f"{type(self.weights).__name__} and {type(self.sqp).__name__}")
         check_qp_solver(self.qp_solver, self.sqp.hessian)
         check_workers(self.workers, self.qp_solver)
-        if int(self.horizon) != self.horizon or self.horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {self.horizon}")
-        if not self.epsilon > 0:
-            raise ValueError(f"epsilon must be positive, got {self.epsilon}")
-        if int(self.max_plan_age) != self.max_plan_age or self.max_plan_age < 0:
-            raise ValueError(f"max_plan_age must be a non-negative integer, got {self.max_plan_age}")
+        integer("horizon", self.horizon, 1)
+        real("epsilon", self.epsilon, positive=True)
+        for name in ("d", "d_beta", "d_l", "dt"):  # None: the scenario's (dt: any)
+            optional_real(name, getattr(self, name), positive=True)
+        integer("max_plan_age", self.max_plan_age, 0)
 
     @classmethod
     def from_paper(cls, scenario: str = "obstacles", n_sqp: int | None = None, solver: str = "exact",

@@ -25,6 +25,7 @@ import numpy as np
 
 from flockenv.dynamics import Dynamics, Unicycle, rollout
 from flockenv.geometry import sigma_map, sigma_map_gradient, sigma_map_hessian, sigma_map_scalar
+from flockenv.validation import real, real_sequence
 from policies.compiled_nlp import (
     evaluate_unicycle,
     evaluate_unicycle_threaded,
@@ -50,6 +51,13 @@ class CostWeights:
     """diag of Q_x per step (eq. 15): alignment of v and omega."""
     ref_weight: tuple[float, ...] = (0.1, 0.1, 0.0, 0.002, 0.001)
     """diag of Q_gamma per step (eq. 20): position, heading, v, omega."""
+
+    def __post_init__(self) -> None:
+        for name in ("q_rep", "q_attr", "q_obs"):
+            real(name, getattr(self, name), positive=True)  # Q_alpha^-, Q_alpha^+, Q_beta > 0
+        for name, bounds in (("input_weight", {"positive": True}), ("align_weight", {"nonnegative": True}),
+                             ("ref_weight", {"nonnegative": True})):
+            real_sequence(name, getattr(self, name), **bounds)
 
 
 @dataclass

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from flockenv.geometry import beta_agents
+from flockenv.validation import boolean, optional_real, real, reals
 from policies.base import FlockingPolicy, check_startup, neighbours_known
 from policies.network import Message, Network
 
@@ -125,19 +126,20 @@ class OlfatiSaberConfig:
         check_startup(self.startup)
         positive = ("dt", "epsilon_sigma", "phi_a", "phi_b", "d", "r_c", "d_beta", "handle_length")
         for name in positive:
-            value = getattr(self, name)
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be positive and finite, got {value}")
+            real(name, getattr(self, name), positive=True)
         for name in ("h_alpha", "h_beta"):
-            if not 0.0 < getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
+            real(name, getattr(self, name), low=0.0, high=1.0, open_low=True, open_high=True)
+        for name in ("c1_alpha", "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma"):
+            real(name, getattr(self, name), nonnegative=True)
+        boolean("saturate", self.saturate)
+        if self.u_max is not None:
+            reals("u_max", self.u_max, 2, positive=True)
+        for name in ("mass", "inertia"):
+            optional_real(name, getattr(self, name), positive=True)
         if self.phi_a > self.phi_b:
             raise ValueError(f"OS (15) needs 0 < a <= b, got a={self.phi_a}, b={self.phi_b}")
         if self.d >= self.r_c:
             raise ValueError(f"d={self.d} must be smaller than r_c={self.r_c}")
-        for name in ("c1_alpha", "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.beta_geometry not in BETA_GEOMETRIES:
             raise ValueError(f"beta_geometry must be one of {BETA_GEOMETRIES}, got {self.beta_geometry!r}")
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from flockenv.validation import boolean, integer, optional_real, real
 from policies.ocp import Iterate, Linearisation, LocalProblems, NLDMPFProblem, flat_variables
 from policies.qp import ClarabelQP
 from policies.qp_backends import (  # noqa: F401 - QP_SOLVERS, check_workers: re-exported for callers of this module
@@ -88,12 +89,12 @@ class SQPSettings:
                       "slack_start": "zero", **overrides})
 
     def __post_init__(self) -> None:
-        if int(self.n_sqp) != self.n_sqp or self.n_sqp < 1:
-            raise ValueError(f"n_sqp must be a positive integer, got {self.n_sqp}")
-        if self.tol is not None and not self.tol > 0:
-            raise ValueError(f"tol must be positive or None, got {self.tol}")
-        if not 0 < self.backtrack < 1:
-            raise ValueError(f"backtrack must be in (0, 1), got {self.backtrack}")
+        integer("n_sqp", self.n_sqp, 1)
+        optional_real("tol", self.tol, positive=True)
+        boolean("line_search", self.line_search)
+        real("armijo_eta", self.armijo_eta, low=0.0, high=1.0, open_low=True, open_high=True)
+        real("backtrack", self.backtrack, low=0.0, high=1.0, open_low=True, open_high=True)
+        integer("max_backtracks", self.max_backtracks, 0)
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
         if self.bfgs_update not in ("damped", "halving"):
