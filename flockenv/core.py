@@ -14,6 +14,7 @@ gives what a core of one swarm gives from the same seed and actions, bit for bit
 
 from __future__ import annotations
 
+import difflib
 import math
 import warnings
 from dataclasses import dataclass
@@ -40,6 +41,8 @@ REWARD_INFO_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
 """The reward terms of :class:`~flockenv.rewards.RewardConfig`, one key each (their sum is the reward)."""
 INFO_KEYS = SWARM_INFO_KEYS + SUMMARY_INFO_KEYS + AGENT_INFO_KEYS + REWARD_INFO_KEYS
 """Every key of ``infos="full"``, at every step and at reset: numbers only (bool, int or float)."""
+RESET_OPTIONS = ("initial_states",)
+"""The keys of a reset's options (``FlockingEnv.reset(options=...)``, ``BatchedFlockingEnv.set_options``)."""
 INFO_MODES = ("full", "minimal", "verbose")
 """What the infos hold: "full" (:data:`INFO_KEYS`), "minimal" (the summary at the last step only) or "verbose"
 (full plus the neighbours' names; ``FlockingEnv`` only: a batched env's rows carry numbers)."""
@@ -59,6 +62,22 @@ class Geometry:
     beta_dist: np.ndarray
     look: np.ndarray | None
     target_dist: np.ndarray
+
+
+def check_reset_options(options: Any, stacklevel: int = 3) -> None:
+    """A reset's options, checked the same way by both adapters: a dict; a misspelt key (close to one of
+    :data:`RESET_OPTIONS`) raises naming it; any other unknown key warns (PettingZoo's ``parallel_api_test``
+    probes ``reset(options={"options": 1})``)."""
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+    for key in options:
+        if key in RESET_OPTIONS:
+            continue
+        close = difflib.get_close_matches(str(key), RESET_OPTIONS, n=1, cutoff=0.6)
+        if close:
+            raise ValueError(f"unknown reset option {key!r}; did you mean {close[0]!r}? valid: {list(RESET_OPTIONS)}")
+        warnings.warn(f"reset option {key!r} is unknown and ignored; valid: {list(RESET_OPTIONS)}",
+                      stacklevel=stacklevel)
 
 
 class SwarmCore:

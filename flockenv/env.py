@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import itertools
 import numbers
 import warnings
@@ -19,10 +18,12 @@ from flockenv.core import (
     AGENT_INFO_KEYS,
     INFO_KEYS,
     INFO_MODES,
+    RESET_OPTIONS,
     REWARD_INFO_KEYS,
     SUMMARY_INFO_KEYS,
     SWARM_INFO_KEYS,
     SwarmCore,
+    check_reset_options,
 )
 from flockenv.dynamics import Dynamics
 from flockenv.neighbours import Neighbours
@@ -33,8 +34,6 @@ from flockenv.scenarios import Scenario, check_real
 from flockenv.settings import DTYPES, OBS_MODES
 
 _ROW_INFO_KEYS = AGENT_INFO_KEYS + REWARD_INFO_KEYS
-RESET_OPTIONS = ("initial_states",)
-"""The keys ``reset(options=...)`` accepts."""
 __all__ = ["AGENT_INFO_KEYS", "DTYPES", "FlockingEnv", "INFO_KEYS", "INFO_MODES", "NEIGHBOUR_FEATURES",
            "OBSTACLE_FEATURES", "OBS_MODES", "REWARD_INFO_KEYS", "RESET_OPTIONS", "SUMMARY_INFO_KEYS",
            "SWARM_INFO_KEYS", "TARGET_FEATURES"]
@@ -242,7 +241,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
             core.generators[0] = np.random.default_rng(seed)
         if options is not None and not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        self._check_reset_options(options or {})
+        check_reset_options(options or {})
         core.reset(np.zeros(1, dtype=np.int64), [(options or {}).get("initial_states")])
         self._started = True
         self.agents = list(self.possible_agents)
@@ -354,19 +353,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
         numeric (complex, None, strings), of the wrong shape or not finite. ``step`` checks every action so."""
         self._check_agent(agent)
         return _checked_action(agent, action, self.model.input_dim)
-
-    @staticmethod
-    def _check_reset_options(options: dict) -> None:
-        """A misspelt option (close to one of :data:`RESET_OPTIONS`) raises; any other unknown key warns, since
-        PettingZoo's ``parallel_api_test`` probes ``reset(options={"options": 1})``."""
-        for key in options:
-            if key in RESET_OPTIONS:
-                continue
-            close = difflib.get_close_matches(str(key), RESET_OPTIONS, n=1, cutoff=0.6)
-            if close:
-                raise ValueError(f"unknown reset option {key!r}; did you mean {close[0]!r}? "
-                                 f"valid: {list(RESET_OPTIONS)}")
-            warnings.warn(f"reset option {key!r} is unknown and ignored; valid: {list(RESET_OPTIONS)}", stacklevel=3)
 
     def _j_q(self, nbrs: Neighbours | None = None) -> float:
         """J_q (eq. 31) of the current states (``nbrs``: their graph, if known)."""

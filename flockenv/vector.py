@@ -39,10 +39,12 @@ from flockenv.core import (
     SUMMARY_INFO_KEYS,
     SWARM_INFO_KEYS,
     SwarmCore,
+    check_reset_options,
 )
 from flockenv.dynamics import Dynamics
 from flockenv.rewards import TERM_NAMES, RewardConfig
 from flockenv.scenarios import Scenario
+from flockenv.validation import integer
 
 BATCHED_INFO_MODES = tuple(mode for mode in INFO_MODES if mode != "verbose")
 """The :data:`~flockenv.core.INFO_MODES` of the batched env (no neighbour names)."""
@@ -124,8 +126,8 @@ class BatchedFlockingEnv(VecEnv):
                  infos: str = "minimal", block_rows: int = BLOCK_ROWS, **env_kwargs: Any) -> None:
         if VecEnv is object:
             raise ImportError("BatchedFlockingEnv needs stable-baselines3: pip install -e '.[rl]'")
-        if int(n_envs) != n_envs or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs}")
+        integer("n_envs", n_envs, 1)
+        integer("block_rows", block_rows, 1)
         if infos not in BATCHED_INFO_MODES:
             raise ValueError(f"infos must be one of {BATCHED_INFO_MODES}, got {infos!r}")
         for name in ("render_mode", "record_trajectory", "render_speed"):
@@ -160,6 +162,7 @@ class BatchedFlockingEnv(VecEnv):
         """Swarm b draws its next reset from ``default_rng(seed + b)``; returns the seed of every row."""
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
+        integer("seed", seed, 0)  # as FlockingEnv.reset(seed=...): None or an integer >= 0
         self._swarm_seeds = [int(seed) + b for b in range(self.n_swarms)]
         return [s for s in self._swarm_seeds for _ in range(self.n_agents)]
 
@@ -176,6 +179,17 @@ class BatchedFlockingEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         return self._core.observations
+
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        """Options of the next reset (:data:`~flockenv.core.RESET_OPTIONS`), for every row or one dict per row
+        (row ``b * N`` holds swarm b's); checked as ``FlockingEnv.reset`` checks its ``options``."""
+        rows = [options or {}] * self.num_envs if options is None or isinstance(options, dict) else list(options)
+        if len(rows) != self.num_envs:
+            raise ValueError(f"set_options takes one dict for every row or a list of {self.num_envs} (one per row), "
+                             f"got a list of {len(rows)}")
+        for row in rows:
+            check_reset_options(row if row is not None else {})
+        super().set_options(options)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -298,13 +312,13 @@ class BatchedFlockingEnv(VecEnv):
 
     def _action_array(self, actions: Any) -> np.ndarray:
         m = self.model.input_dim
-        try:
-            u = np.asarray(actions, dtype=float)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"actions are not numeric ({err})") from None
-        if u.size != self.num_envs * m:
-            raise ValueError(f"actions must have shape ({self.num_envs}, {m}), got {u.shape}")
-        u = u.reshape(self.num_envs, m)
+        raw = np.asarray(actions)
+        if raw.dtype.kind not in "fiu":
+            raise ValueError(f"actions must be real numbers, got an array of {raw.dtype}")
+        if raw.shape not in ((self.num_envs, m), (self.num_envs * m,)):  # another shape would mix up the rows
+            raise ValueError(f"actions must have shape ({self.num_envs}, {m}) (one row per robot) or "
+                             f"({self.num_envs * m},) (those rows flat), got {raw.shape}")
+        u = raw.astype(float).reshape(self.num_envs, m)
         if not np.isfinite(u).all():
             r = int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])
             b, i = divmod(r, self.n_agents)

@@ -379,3 +379,27 @@ def test_local_observations_are_dicts_of_rows():
     obs, _, dones, infos = venv.step(np.zeros((10, 2)))
     assert dones.all() and set(infos[7]["terminal_observation"]) == set(obs)
     assert venv.observation_space.contains({key: value[7] for key, value in obs.items()})
+
+
+def test_the_batched_env_checks_as_strictly_as_the_parallel_env():
+    import warnings
+
+    venv = BatchedFlockingEnv(n_envs=2, scenario="free_flocking", n_agents=4, initial_states="random", seed=0)
+    venv.reset()
+    good = venv.sample_actions()
+    for bad, message in ((good.T, "shape"), (good.reshape(2, 4, 2), "shape"), (good[:-1], "shape"),
+                         (good.astype(complex), "real numbers"), (np.full((8, 2), "1"), "real numbers")):
+        with pytest.raises(ValueError, match=message):
+            venv.step(bad)
+    for kwargs, name in (({"n_envs": True}, "n_envs"), ({"n_envs": 1.5}, "n_envs"), ({"block_rows": 0}, "block_rows"),
+                         ({"seed": 1.5}, "seed"), ({"seed": -1}, "seed")):
+        with pytest.raises(ValueError, match=name):
+            BatchedFlockingEnv(scenario="free_flocking", n_agents=4, **kwargs)
+    with pytest.raises(ValueError, match="did you mean 'initial_states'"):
+        venv.set_options({"inital_states": "paper"})
+    with pytest.raises(ValueError, match="one per row"):
+        venv.set_options([{}] * 3)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        venv.set_options({"something": 1})
+    assert "unknown and ignored" in str(caught[0].message)
