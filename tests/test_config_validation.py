@@ -8,8 +8,8 @@ import pytest
 
 from flockenv.rewards import RewardConfig
 from flockenv.validation import boolean, integer, real, real_sequence
-from policies.nldmpf import NLDMPFConfig
 from policies.network import BernoulliLossNetwork, BurstyLossNetwork, DelayedNetwork, LossyDelayedNetwork
+from policies.nldmpf import NLDMPFConfig
 from policies.ocp import CostWeights
 from policies.olfati_saber import OlfatiSaberConfig
 from policies.sqp import SQPSettings
