@@ -243,6 +243,11 @@ def make_dynamics(name: str, dt: float, mass: float = 1.0, inertia: float = 0.25
     raise ValueError(f"unknown dynamics {name!r}; choose 'unicycle' or 'double_integrator'")
 
 
+def dynamics_name(model: Dynamics) -> str:
+    """The :func:`make_dynamics` name of a model ("unicycle", "double_integrator"; else its class name)."""
+    return {Unicycle: "unicycle", DoubleIntegrator: "double_integrator"}.get(type(model), type(model).__name__)
+
+
 def _check_positive(**values: float) -> None:
     for name, value in values.items():
         if not np.isfinite(value) or value <= 0:

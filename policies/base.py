@@ -71,6 +71,10 @@ class FlockingPolicy(ABC):
         if getattr(base, "obs_mode", None) != self.obs_mode:
             raise ValueError(f"{type(self).__name__} reads obs_mode={self.obs_mode!r} observations, "
                              f"but the env has obs_mode={getattr(base, 'obs_mode', None)!r}")
+        env_dt = getattr(base, "dt", None)
+        if self.dt is not None and env_dt is not None and not np.isclose(env_dt, self.dt):
+            raise ValueError(f"{getattr(self, 'name', type(self).__name__)} runs at dt={self.dt} s but the env at "
+                             f"dt={env_dt} s: build the env with dt=policy.dt (policies.registry.make_env does)")
         dtype = self.env_kwargs.get("dtype")
         if dtype is not None and np.dtype(dtype) != getattr(base, "dtype", np.dtype(dtype)):
             warnings.warn(f"{type(self).__name__} expects dtype={dtype!r} observations, the env gives "

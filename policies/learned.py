@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from flockenv.dynamics import dynamics_name
 from policies.base import FlockingPolicy
 
 LAYOUT_KEYS = ("max_neighbours", "max_obstacles", "dynamics")
@@ -145,6 +146,13 @@ class SB3Policy(FlockingPolicy):
         act = base.action_space(self.agents[0])
         if tuple(act.shape) != self.low.shape:
             raise ValueError(f"{self.name}: the env's actions have shape {act.shape}, the model's {self.low.shape}")
+        if not (np.allclose(act.low, self.low) and np.allclose(act.high, self.high)):
+            raise ValueError(f"{self.name}: the env's input bounds are {act.high.tolist()}, the model was trained "
+                             f"with {self.high.tolist()} (u_max): its actions would mean other forces")
+        trained = self.env_kwargs.get("dynamics")
+        if trained is not None and trained != dynamics_name(base.model):
+            raise ValueError(f"{self.name}: trained on dynamics={trained!r}, the env has "
+                             f"dynamics={dynamics_name(base.model)!r}: its actions would mean other inputs")
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """Apply the saved VecNormalize statistics (as ``VecNormalize.normalize_obs``)."""

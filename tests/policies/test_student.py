@@ -98,3 +98,18 @@ def test_the_shipped_students_meet_their_targets_from_the_paper_starts():
             assert s["J_q_final"] <= 0.05 and flockenv.metrics.is_connected(final, env.scenario.r_c), s
     with pytest.raises(ValueError, match="no pretrained policy"):
         pretrained("racetrack")
+
+
+def test_a_student_refuses_an_env_it_was_not_trained_for():
+    import flockenv
+    from policies.learned import pretrained
+
+    student = pretrained("free_flocking")
+    base = {"scenario": "free_flocking", **student.env_kwargs}
+    for overrides, message in (({"dt": 0.02}, r"runs at dt=0.3 s but the env at dt=0.02 s"),
+                               ({"dynamics": "double_integrator"}, "dynamics='unicycle'"),
+                               ({"u_max": (2.0, 1.0)}, "input bounds")):
+        env = flockenv.parallel_env(**{**base, **overrides})
+        with pytest.raises(ValueError, match=message):
+            student.reset(env)
+    student.reset(flockenv.parallel_env(**base, dt=student.dt))  # the env it was made for
