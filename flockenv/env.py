@@ -281,12 +281,14 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     def state(self) -> np.ndarray:
         """The states of all robots (N n,), ``state_space``'s dtype: e.g. a centralised critic's input."""
+        self._check_reset("state")
         return self._core.x.reshape(-1).astype(self.dtype)
 
     def render(self):
         if self._renderer is None:
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
+        self._check_reset("render")
         x, nbrs = self._core.x, self._core.neighbours()
         return self._renderer.draw(self.model.position(x), self.model.heading(x), (nbrs.pair_i, nbrs.pair_j),
                                    self._core.obstacles, self._core.target, self._t)
@@ -302,6 +304,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
     @property
     def states(self) -> np.ndarray:
         """Current states (N, n) (a copy)."""
+        self._check_reset("states")
         return self._core.x.copy()
 
     @property

@@ -615,3 +615,13 @@ def test_flat_observations_of_a_local_env_are_a_flat_envs(scenario, n_agents):
         noisy.flat_observations()
     with pytest.raises(RuntimeError, match="before reset"):
         flockenv.parallel_env(scenario=scenario).flat_observations()
+
+
+def test_state_states_and_render_before_reset_raise_as_trajectory_does():
+    env = flockenv.parallel_env(n_agents=3, initial_states="random", render_mode="rgb_array")
+    for name, call in (("state", env.state), ("states", lambda: env.states), ("render", env.render),
+                       ("trajectory", env.trajectory)):
+        with pytest.raises(RuntimeError, match=rf"{name}\(\) before reset\(\)"):
+            call()
+    env.reset(seed=0)
+    assert env.state().shape == (15,) and env.states.shape == (3, 5) and env.render().ndim == 3
