@@ -48,7 +48,9 @@ def check_spec(spec: str) -> None:
     if spec.endswith((".npz", ".json")):
         if not (Path(spec).with_suffix(".npz").exists() and Path(spec).with_suffix(".json").exists()):
             raise ValueError(f"a student is STEM.npz with STEM.json beside it; {spec!r} is not one")
-    elif not (spec.endswith(".zip") or Path(spec).exists()):
+    elif spec.endswith(".zip") and not Path(spec).is_file():
+        raise ValueError(f"no saved model at {spec!r} (an SB3 .zip)")
+    elif not Path(spec).exists():
         raise ValueError(f"unknown policy {spec!r}: use one of {POLICY_NAMES} or the path of a saved model "
                          "(an SB3 .zip or a student .npz)")
 

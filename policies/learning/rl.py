@@ -28,9 +28,11 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
 import flockenv
+from flockenv import settings
 from flockenv._atomic import register, replaced_atomically, write_json
 from flockenv.metrics import SUMMARY_FIELDS
 from flockenv.rewards import RewardConfig
+from flockenv.validation import integer, real
 from flockenv.vector import BatchedFlockingEnv
 from policies.rollout import run_episode
 from policies.student import ACTOR_PREFIXES, actor_parameters
@@ -127,6 +129,28 @@ class TrainConfig:
             raise ValueError(f"curriculum_fraction must be in (0, 1), got {self.curriculum_fraction}")
         if self.critic_warmup < 0 or (self.critic_warmup and self.algo != "ppo"):
             raise ValueError(f"critic_warmup must be >= 0 and needs algo 'ppo', got {self.critic_warmup}")
+        for name, minimum in (("total_timesteps", 1), ("n_envs", 1), ("seed", 0), ("n_steps", 1), ("batch_size", 1),
+                              ("n_epochs", 1), ("buffer_size", 1), ("learning_starts", 0), ("gradient_steps", 1),
+                              ("eval_freq", 0), ("eval_episodes", 1), ("checkpoint_freq", 0),
+                              ("final_eval_episodes", 0), ("torch_threads", 1), ("critic_warmup", 0)):
+            integer(name, getattr(self, name), minimum)
+        for name in ("n_agents", "episode_steps"):
+            if getattr(self, name) is not None:
+                integer(name, getattr(self, name), 1)
+        real("learning_rate", self.learning_rate, positive=True)
+        real("gamma", self.gamma, low=0.0, high=1.0, open_low=True)
+        real("gae_lambda", self.gae_lambda, low=0.0, high=1.0)
+        real("clip_range", self.clip_range, positive=True)
+        real("ent_coef", self.ent_coef, nonnegative=True)
+        real("log_std_init", self.log_std_init)
+        if not self.net_arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in self.net_arch):
+            raise ValueError(f"net_arch must be one or more layer widths >= 1, got {self.net_arch}")
+        for n in self.curriculum_agents:
+            integer("curriculum_agents", n, 1)
+        try:  # the env's settings (scenario_options, reward, dt, n_agents, ...), checked now
+            settings.make_settings(**self.env_kwargs())
+        except TypeError as err:  # an unknown scenario option or reward weight
+            raise ValueError(str(err)) from None
         if self.init_student is not None:
             self.net_arch = list(self.student()[1].net_arch)  # checked now, before any training; its shape
 

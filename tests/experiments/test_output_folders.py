@@ -142,3 +142,24 @@ def test_a_resume_with_a_changed_model_file_is_refused(tmp_path):
     np.savez(tmp_path / "student.npz", **weights)
     with pytest.raises(ValueError, match="model_sha256"):
         compare.main([*argv, "--resume"])
+
+
+@pytest.mark.parametrize("argv", [["--n-agents", "0"], ["--batch-size", "0"], ["--learning-rate", "-1"],
+                                  ["--reward", "foo=1"], ["--scenario-options", "foo=1"], ["--dt", "-1"],
+                                  ["--gamma", "2"], ["--net-arch", "0"], ["--n-envs", "0"]])
+def test_train_rl_checks_every_value_before_claiming_a_folder(argv, tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    from experiments import train_rl
+
+    with pytest.raises(SystemExit):
+        train_rl.main([*argv, "--out", str(tmp_path / "never")])
+    assert "error:" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
+
+
+def test_compare_refuses_a_missing_model_before_claiming_a_folder(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        compare.main(["--policies", "olfati-saber", str(tmp_path / "gone" / "model.zip"), "--out",
+                      str(tmp_path / "never")])
+    assert "no saved model at" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()

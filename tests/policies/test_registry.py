@@ -36,7 +36,8 @@ def test_make_env_puts_overrides_on_top_of_what_the_policy_needs():
 
 def test_specs_are_checked_with_a_clear_error(tmp_path):
     check_spec("nldmpf")
-    check_spec("runs/ppo/model.zip")  # an SB3 zip is checked when it loads
+    with pytest.raises(ValueError, match="no saved model at"):
+        check_spec(str(tmp_path / "model.zip"))  # checked before any run, not when it loads
     with pytest.raises(ValueError, match="unknown policy 'nonsense'"):
         make_policy("nonsense")
     with pytest.raises(ValueError, match="STEM.npz with STEM.json"):
