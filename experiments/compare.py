@@ -339,16 +339,19 @@ def _file_safe(name: str) -> str:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Reproduce Table 1 and Figs. 3-4 of the paper.")
-    parser.add_argument("--policies", nargs="+", default=["nldmpf", "olfati-saber"],
+    parser.add_argument("--policies", nargs="+", action="extend", default=None,
                         help="nldmpf, nldmpf-original, olfati-saber, distilled (the shipped student) and/or paths of "
-                             "saved learned policies (an SB3 .zip or a student .npz); NAME=SPEC names a policy's rows")
+                             "saved learned policies (an SB3 .zip or a student .npz); NAME=SPEC names a policy's rows "
+                             "(default: nldmpf olfati-saber; given twice, both lists)")
     parser.add_argument("--solver", default="exact", choices=[*NLDMPF_BY_SOLVER, "both"],
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
                              "quasi-Newton SQP emulated (row nldmpf-original, ~7 min) or both; default exact")
     add_nldmpf_arguments(parser)
     parser.add_argument("--scenario", default="obstacles", choices=sorted(flockenv.SCENARIOS))
-    parser.add_argument("--initial-states", default="paper", choices=["paper", "random"])
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random initial states")
+    parser.add_argument("--initial-states", default=None, choices=["paper", "random"],
+                        help="the single comparison's start (default paper)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the single comparison's random initial states "
+                                                                "(default 0)")
     parser.add_argument("--min-separation", type=float, default=None, metavar="M",
                         help="random initial positions at least M m apart (default: independent draws, as the paper)")
     parser.add_argument("--seeds", type=int, default=0, help="Monte Carlo over this many random initial states")
@@ -364,6 +367,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="also write animation.mp4 and animation.gif of the runs side by side")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    study = args.seeds > 0 or args.perturb is not None
+    if study and args.initial_states is not None:
+        parser.error("--seeds and --perturb choose their own starts (random, or the paper's perturbed); "
+                     "--initial-states is for the single comparison")
+    if study and args.seed is not None:
+        parser.error("--seeds runs seeds 0, 1, ... (and --perturb its own); --seed is for the single comparison")
+    if args.min_separation is not None and (args.perturb is not None or
+                                            (not study and (args.initial_states or "paper") == "paper")):
+        parser.error("--min-separation spaces random starts; the paper's start (and --perturb's) is fixed: "
+                     "use it with --initial-states random or --seeds")
+    if not study and (args.workers > 1 or args.address is not None):
+        parser.error("--workers and --address run a --seeds or --perturb study; a single comparison is one run "
+                     "per policy")
+    args.policies = args.policies or ["nldmpf", "olfati-saber"]
+    args.initial_states = args.initial_states or "paper"
+    args.seed = 0 if args.seed is None else args.seed
     check_sweep_arguments(parser, args)
     check_nldmpf_arguments(parser, args)
     for spec in args.policies:

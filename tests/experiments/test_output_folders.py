@@ -163,3 +163,24 @@ def test_compare_refuses_a_missing_model_before_claiming_a_folder(tmp_path, caps
                       str(tmp_path / "never")])
     assert "no saved model at" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--seeds", "2", "--seed", "3"], "--seed is for the single comparison"),
+    (["--seeds", "2", "--initial-states", "paper"], "--initial-states is for the single comparison"),
+    (["--perturb", "1e-3", "--initial-states", "random"], "--initial-states is for the single comparison"),
+    (["--min-separation", "2"], "--min-separation spaces random starts"),
+    (["--perturb", "1e-3", "--min-separation", "2"], "--min-separation spaces random starts"),
+    (["--workers", "2"], "a single comparison is one run per policy"),
+])
+def test_compare_refuses_options_it_would_ignore(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        compare.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_compare_policies_given_twice_are_both_kept():
+    assert compare.parse_args(["--policies", "nldmpf", "--policies", "olfati-saber"]).policies == \
+        ["nldmpf", "olfati-saber"]
+    args = compare.parse_args(["--initial-states", "random", "--min-separation", "2", "--seed", "4"])
+    assert (args.policies, args.initial_states, args.seed) == (["nldmpf", "olfati-saber"], "random", 4)
