@@ -193,6 +193,26 @@ class FlockingEnv(ParallelEnv, EzPickle):
             if render_mode is not None else None
         self._started = False
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Before the first reset, the arguments (EzPickle: each copy gets a fresh random generator, so that copies
+        draw different episodes); after it, the whole env, its episode included (states, random generators, step
+        count, online summary, logs): a pickled or copied env goes on exactly where this one is. A live window is
+        not carried: the copy opens its own."""
+        if not self._started:
+            return EzPickle.__getstate__(self)
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if "_core" not in state:  # the arguments only: a new env
+            EzPickle.__setstate__(self, state)
+            return
+        self.__dict__.update(state)
+        if self.render_mode is not None:
+            self._renderer = SwarmRenderer(self.render_mode, dt=self.dt,
+                                           realtime_factor=float(self._ezpickle_kwargs.get("render_speed", 1.0)))
+
     def _check_modes(self, render_mode: str | None, render_speed: float, infos: str, record_trajectory: bool) -> None:
         """``ValueError`` naming the argument for an unknown mode or a bad render speed / log switch."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

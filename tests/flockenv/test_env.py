@@ -625,3 +625,26 @@ def test_state_states_and_render_before_reset_raise_as_trajectory_does():
             call()
     env.reset(seed=0)
     assert env.state().shape == (15,) and env.states.shape == (3, 5) and env.render().ndim == 3
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_copied_env_goes_on_exactly_where_it_was(how):
+    import copy
+    import pickle
+
+    env = flockenv.parallel_env(n_agents=5, initial_states="random", position_noise=0.1, actuator_noise=0.05,
+                                max_steps=20, render_mode="rgb_array")
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    actions = [{a: rng.uniform(-1, 1, 2) for a in env.possible_agents} for _ in range(12)]
+    for u in actions[:6]:
+        env.step(u)
+    twin = pickle.loads(pickle.dumps(env)) if how == "pickle" else copy.deepcopy(env)
+    assert twin.agents == env.agents and twin.episode_summary() == env.episode_summary()
+    for u in actions[6:]:
+        a, b = env.step(u), twin.step(u)
+        for x, y in zip(a[0].values(), b[0].values(), strict=True):  # the noise draws go on the same way
+            np.testing.assert_array_equal(x, y)
+        assert a[1:] == b[1:]
+    np.testing.assert_array_equal(env.trajectory()[1], twin.trajectory()[1])
+    assert twin.render().shape == env.render().shape
