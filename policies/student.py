@@ -109,19 +109,37 @@ def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str
     for p in (npz, meta_path):
         if not p.exists():
             raise FileNotFoundError(f"a student is STEM.npz with STEM.json beside it; {p} is missing")
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != STUDENT_FORMAT:
-        raise ValueError(f"{meta_path}: student format {meta.get('format')!r}, this version reads {STUDENT_FORMAT}")
-    s = meta["spec"]
-    spec = StudentSpec(obs_dim=int(s["obs_dim"]), action_high=tuple(s["action_high"]), net_arch=tuple(s["net_arch"]),
-                       activation=s["activation"], log_std_init=float(s["log_std_init"]))
+    try:
+        meta = json.loads(meta_path.read_text())
+    except ValueError as err:
+        raise ValueError(f"{meta_path}: not a student's JSON ({err})") from None
+    if not isinstance(meta, dict) or meta.get("format") != STUDENT_FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else None
+        raise ValueError(f"{meta_path}: student format {found!r}, this version reads {STUDENT_FORMAT}")
+    try:
+        s = meta["spec"]
+        spec = StudentSpec(obs_dim=int(s["obs_dim"]), action_high=tuple(float(v) for v in s["action_high"]),
+                           net_arch=tuple(int(w) for w in s["net_arch"]), activation=s["activation"],
+                           log_std_init=float(s["log_std_init"]))
+        clip_obs, epsilon = float(meta["clip_obs"]), float(meta["epsilon"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{meta_path}: a missing or malformed field of the student's spec ({err!r})") from None
     policy = make_student(spec)
     with np.load(npz, allow_pickle=False) as data:
-        state = {k.removeprefix("param/"): torch.from_numpy(np.array(data[k])) for k in data.files
-                 if k.startswith("param/")}
-        stats = ObsStats(np.array(data["obs_mean"]), np.array(data["obs_var"]), float(meta["clip_obs"]),
-                         float(meta["epsilon"]))
-    missing, unexpected = policy.load_state_dict(state, strict=False)
+        missing_arrays = [k for k in ("obs_mean", "obs_var") if k not in data.files]
+        if missing_arrays:
+            raise ValueError(f"{npz}: no {missing_arrays} (the observation statistics)")
+        arrays = {k: np.array(data[k]) for k in data.files}
+    bad = [k for k, v in arrays.items() if v.dtype.kind != "f" or not np.all(np.isfinite(v))]
+    if bad:
+        raise ValueError(f"{npz}: {bad} hold non-finite or non-float values")
+    state = {k.removeprefix("param/"): torch.from_numpy(v) for k, v in arrays.items() if k.startswith("param/")}
+    stats = ObsStats(arrays["obs_mean"], arrays["obs_var"], clip_obs, epsilon)
+    try:
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+    except RuntimeError as err:  # a tensor of another shape
+        raise ValueError(f"{npz}: weights do not fit the network of {meta_path} ({str(err).splitlines()[-1].strip()})"
+                         ) from None
     if unexpected or any(not k.startswith(CRITIC_PREFIXES) for k in missing):
         raise ValueError(f"{npz}: weights do not fit the network of {meta_path} (missing "
                          f"{[k for k in missing if not k.startswith(CRITIC_PREFIXES)]}, unexpected {unexpected})")

@@ -113,3 +113,42 @@ def test_a_student_refuses_an_env_it_was_not_trained_for():
         with pytest.raises(ValueError, match=message):
             student.reset(env)
     student.reset(flockenv.parallel_env(**base, dt=student.dt))  # the env it was made for
+
+
+def test_a_damaged_student_file_names_the_file_and_what_is_wrong(tmp_path):
+    import json as json_module
+    import shutil
+    from importlib import resources
+
+    shipped = resources.files("policies").joinpath("data")
+
+    def copy(name):
+        for suffix in (".npz", ".json"):
+            shutil.copyfile(shipped / f"distilled_free_flocking{suffix}", tmp_path / f"{name}{suffix}")
+        return tmp_path / f"{name}.npz"
+
+    meta = json_module.loads((shipped / "distilled_free_flocking.json").read_text())
+    cases = []
+    path = copy("no_spec")
+    path.with_suffix(".json").write_text(json_module.dumps({k: v for k, v in meta.items() if k != "spec"}))
+    cases.append((path, "no_spec.json: a missing or malformed field"))
+    path = copy("bad_width")
+    path.with_suffix(".json").write_text(json_module.dumps({**meta, "spec": {**meta["spec"], "net_arch": ["wide"]}}))
+    cases.append((path, "bad_width.json: a missing or malformed field"))
+    path = copy("not_json")
+    path.with_suffix(".json").write_text("{not json")
+    cases.append((path, "not_json.json: not a student's JSON"))
+    path = copy("nan_weights")
+    arrays = dict(np.load(path))
+    first = next(k for k in arrays if k.startswith("param/"))
+    arrays[first] = np.full_like(arrays[first], np.nan)
+    np.savez(path, **arrays)
+    cases.append((path, rf"nan_weights.npz: \['{first}'\] hold non-finite"))
+    path = copy("wrong_shape")
+    arrays = dict(np.load(path))
+    arrays[first] = arrays[first][:-1]
+    np.savez(path, **arrays)
+    cases.append((path, "wrong_shape.npz: weights do not fit"))
+    for path, message in cases:
+        with pytest.raises(ValueError, match=message):
+            load_student(path)
