@@ -116,7 +116,6 @@ def test_a_student_refuses_an_env_it_was_not_trained_for():
 
 
 def test_a_damaged_student_file_names_the_file_and_what_is_wrong(tmp_path):
-    import json as json_module
     import shutil
     from importlib import resources
 
@@ -127,13 +126,13 @@ def test_a_damaged_student_file_names_the_file_and_what_is_wrong(tmp_path):
             shutil.copyfile(shipped / f"distilled_free_flocking{suffix}", tmp_path / f"{name}{suffix}")
         return tmp_path / f"{name}.npz"
 
-    meta = json_module.loads((shipped / "distilled_free_flocking.json").read_text())
+    meta = json.loads((shipped / "distilled_free_flocking.json").read_text())
     cases = []
     path = copy("no_spec")
-    path.with_suffix(".json").write_text(json_module.dumps({k: v for k, v in meta.items() if k != "spec"}))
+    path.with_suffix(".json").write_text(json.dumps({k: v for k, v in meta.items() if k != "spec"}))
     cases.append((path, "no_spec.json: a missing or malformed field"))
     path = copy("bad_width")
-    path.with_suffix(".json").write_text(json_module.dumps({**meta, "spec": {**meta["spec"], "net_arch": ["wide"]}}))
+    path.with_suffix(".json").write_text(json.dumps({**meta, "spec": {**meta["spec"], "net_arch": ["wide"]}}))
     cases.append((path, "bad_width.json: a missing or malformed field"))
     path = copy("not_json")
     path.with_suffix(".json").write_text("{not json")
