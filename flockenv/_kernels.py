@@ -99,6 +99,22 @@ def finite_rows(values: np.ndarray):
 
 
 @_jit
+def first_non_finite(states: np.ndarray, rewards: np.ndarray, observations: np.ndarray) -> int:
+    """0 if every state (M, n), reward (M,) and observation (M, D) is finite; else 1, 2 or 3: which of them is not
+    (the first found, in that order). One pass: the guard that no NaN or inf leaves the env."""
+    for v in states.flat:
+        if not np.isfinite(v):
+            return 1
+    for v in rewards.flat:
+        if not np.isfinite(v):
+            return 2
+    for v in observations.flat:
+        if not np.isfinite(v):
+            return 3
+    return 0
+
+
+@_jit
 def smallest(values: np.ndarray) -> float:
     """The smallest entry of ``values`` (any shape), inf when it is empty (as ``np.min``, NaN aside)."""
     out = np.inf

@@ -166,6 +166,7 @@ class SwarmCore:
         else:
             self.observations[rows] = obs
         self.geometries = [geo] if everything and len(self.blocks) == 1 else None
+        self._check_finite("reset")
 
     def step(self, u: np.ndarray) -> np.ndarray:
         """One step of every swarm with the commanded inputs ``u`` (B N, m) (finite floats): actuator noise,
@@ -202,7 +203,25 @@ class SwarmCore:
                 geos.append(geo)
             self.observations = _concatenate(parts)
             self.geometries = geos
+        self._check_finite("step")
         return saturated
+
+    def _check_finite(self, when: str) -> None:
+        """``FloatingPointError`` naming what became non-finite: no NaN or inf leaves the env (settings whose
+        arithmetic overflows: a huge dt, noise or coordinates, a tiny mass or inertia)."""
+        obs, M = self.observations, len(self.x)
+        if isinstance(obs, dict):  # the local observation's measured states and the points derived from them
+            sensed = np.concatenate([obs["state"], obs["neighbour_states"].reshape(M, -1),
+                                     obs["beta_points"].reshape(M, -1), obs["target"].reshape(M, -1)], axis=1)
+        else:
+            sensed = obs
+        bad = _kernels.first_non_finite(self.x, self.rewards, sensed)
+        if bad:
+            what = ("the robots' states", "the rewards", "the observations")[bad - 1]
+            raise FloatingPointError(
+                f"{what} became NaN or infinite at the {when} (step {self.steps.max()}): the settings overflow "
+                "(dt, mass, inertia, the noise or the coordinates of obstacles, target and initial states out of "
+                "range?); the env never returns non-finite values")
 
     def episode_ends(self) -> tuple[np.ndarray, np.ndarray]:
         """(terminated, truncated) (B,) of the swarms after the last step: a collision with

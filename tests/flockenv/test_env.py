@@ -648,3 +648,17 @@ def test_a_copied_env_goes_on_exactly_where_it_was(how):
         assert a[1:] == b[1:]
     np.testing.assert_array_equal(env.trajectory()[1], twin.trajectory()[1])
     assert twin.render().shape == env.render().shape
+
+
+@pytest.mark.parametrize(("kwargs", "what"), [
+    ({"dt": 1e200}, "rewards"), ({"mass": 1e-300}, "observations"), ({"position_noise": 1e300}, "observations"),
+    ({"position_noise": 1e300, "obs_mode": "local"}, "observations"), ({"target": (1e300, 1e300)}, "observations"),
+])
+def test_no_nan_or_inf_leaves_the_env(kwargs, what):
+    env = flockenv.parallel_env(scenario="obstacles", n_agents=4, initial_states="random", **kwargs)
+    with pytest.raises(FloatingPointError, match=f"the {what} became NaN or infinite"), np.errstate(all="ignore"), \
+            warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step({a: np.ones(2) for a in env.agents})
