@@ -116,6 +116,11 @@ def _checked_initial_spec(sc: Scenario, model: Dynamics, initial_states: str | n
     return initial_states if isinstance(initial_states, str) else checked
 
 
+MAX_FREE_SLOTS = 64
+"""Observation slots (neighbours, obstacles) allowed beyond what a scenario can fill (a fixed layout, e.g. a
+student's K = 6 in a swarm of 3, is fine; a million slots allocated every step is refused)."""
+
+
 def _observation_slots(sc: Scenario, obs_mode: str, max_neighbours: int | None,
                        max_obstacles: int | None) -> tuple[int, int]:
     """K and K_o. Local observations keep at least one (masked) slot: a zero-size Box has no encoder in
@@ -124,8 +129,13 @@ def _observation_slots(sc: Scenario, obs_mode: str, max_neighbours: int | None,
     default_k = 6 if flat else max(1, min(n - 1, 32))
     default_ko = 2 if flat else max(1, len(sc.obstacles))
     least = 0 if flat else 1
-    return (default_k if max_neighbours is None else count("max_neighbours", max_neighbours, least),
-            default_ko if max_obstacles is None else count("max_obstacles", max_obstacles, least))
+    k = default_k if max_neighbours is None else count("max_neighbours", max_neighbours, least)
+    ko = default_ko if max_obstacles is None else count("max_obstacles", max_obstacles, least)
+    for name, value, useful in (("max_neighbours", k, n - 1), ("max_obstacles", ko, len(sc.obstacles))):
+        if value > max(useful, MAX_FREE_SLOTS):  # slots no robot can ever fill, each allocated every step
+            raise ValueError(f"{name}={value} slots, but at most {useful} can ever be filled here (N = {n}, "
+                             f"{len(sc.obstacles)} obstacles): use at most {max(useful, MAX_FREE_SLOTS)}")
+    return k, ko
 
 
 def float_dtype(dtype: Any) -> np.dtype:

@@ -662,3 +662,12 @@ def test_no_nan_or_inf_leaves_the_env(kwargs, what):
         env.reset(seed=0)
         for _ in range(5):
             env.step({a: np.ones(2) for a in env.agents})
+
+
+def test_absurd_observation_slots_are_refused_before_anything_is_allocated():
+    with pytest.raises(ValueError, match="max_neighbours=1000000 slots, but at most 4 can ever be filled"):
+        flockenv.parallel_env(n_agents=5, initial_states="random", max_neighbours=10**6)
+    with pytest.raises(ValueError, match="max_obstacles"):
+        flockenv.parallel_env(n_agents=5, initial_states="random", max_obstacles=10**5)
+    env = flockenv.parallel_env(n_agents=3, initial_states="random", max_neighbours=6)  # a student's fixed layout
+    assert env.max_neighbours == 6
