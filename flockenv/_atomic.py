@@ -20,6 +20,11 @@ from typing import Any
 
 import numpy as np
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: no lock
+    fcntl = None
+
 CLAIM_FILE = ".flockenv-output"
 """The file that marks a folder as the output of one run of an experiment (created exclusively)."""
 MANIFEST_FILE = ".flockenv-manifest"
@@ -34,20 +39,29 @@ def output_root(path: Path) -> Path | None:
     return None
 
 
+@contextlib.contextmanager
+def _locked_manifest(root: Path) -> Iterator[int]:
+    """The manifest of the output folder ``root``, opened (created if missing) and held under an exclusive
+    ``flock`` (where the OS has one): appends of concurrent workers and a rewrite never lose each other's lines."""
+    fd = os.open(root / MANIFEST_FILE, os.O_RDWR | os.O_APPEND | os.O_CREAT, file_mode())
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield fd
+    finally:
+        os.close(fd)  # (closing releases the lock)
+
+
 def register(path: str | os.PathLike, folder: bool = False) -> None:
     """Record in its output folder's manifest that the project wrote ``path`` (``folder``: a folder the project
-    made and fills, e.g. SB3's ``checkpoints/``); nothing outside an output folder. One append of one line
-    (``O_APPEND``): concurrent workers of a sweep do not mix their lines."""
+    made and fills, e.g. SB3's ``checkpoints/``: removed with all it holds); nothing outside an output folder."""
     path = Path(os.path.abspath(path))
     root = output_root(path)
     if root is None:
         return
     line = path.relative_to(root).as_posix() + ("/" if folder else "") + "\n"
-    fd = os.open(root / MANIFEST_FILE, os.O_WRONLY | os.O_APPEND | os.O_CREAT, file_mode())
-    try:
+    with _locked_manifest(root) as fd:
         os.write(fd, line.encode())
-    finally:
-        os.close(fd)
 
 
 def written_paths(root: str | os.PathLike) -> list[str] | None:
@@ -58,35 +72,59 @@ def written_paths(root: str | os.PathLike) -> list[str] | None:
     return list(dict.fromkeys(line for line in manifest.read_text().splitlines() if line))
 
 
+def _inside(root: Path, rel: str) -> Path | None:
+    """``root / rel`` if it lies inside ``root`` through no symlinked folder (a manifest line never reaches
+    out of its folder: no absolute path, no "..", no link), else None."""
+    parts = Path(rel.rstrip("/")).parts
+    if not parts or Path(rel).is_absolute() or ".." in parts:
+        return None
+    target = root
+    for part in parts[:-1]:
+        target = target / part
+        if target.is_symlink() or not target.is_dir():
+            return None
+    return target / parts[-1]
+
+
 def remove_written(root: str | os.PathLike, under: str = "") -> list[Path]:
     """Remove what the manifest of the output folder ``root`` lists (only under the relative folder ``under``, if
-    given), then the folders that this leaves empty; never anything the manifest does not list. The manifest
-    keeps the other entries. Returns the removed paths."""
+    given; a listed folder with all it holds), then the folders this leaves empty; never anything the manifest
+    does not list, nothing outside ``root`` and nothing behind a symlinked folder. The manifest keeps the other
+    entries. Returns the removed paths."""
     import shutil
 
-    root = Path(root)
-    paths = written_paths(root) or []
+    root = Path(os.path.abspath(root))
+    if not (root / MANIFEST_FILE).is_file():
+        return []
     prefix = under.rstrip("/") + "/" if under else ""
-    removed, kept = [], []
-    for rel in paths:
-        if not rel.startswith(prefix) or ".." in Path(rel).parts:
-            kept.append(rel)
-            continue
-        target = root / rel.rstrip("/")
-        if target.is_symlink() or target.is_file():
-            target.unlink()
-        elif rel.endswith("/") and target.is_dir():
-            shutil.rmtree(target)
-        else:
-            continue
-        removed.append(target)
-    for target in sorted({p.parent for p in removed}, key=lambda p: len(p.parts), reverse=True):
-        while target != root and target.is_dir() and not any(target.iterdir()):  # emptied by the removal
-            target.rmdir()
-            target = target.parent
-    manifest = root / MANIFEST_FILE
-    if manifest.exists():
-        atomic_write(manifest, lambda fh: fh.write("".join(f"{rel}\n" for rel in kept)))
+    removed: list[Path] = []
+    with _locked_manifest(root) as fd:
+        os.lseek(fd, 0, os.SEEK_SET)
+        chunks = []
+        while chunk := os.read(fd, 1 << 16):
+            chunks.append(chunk)
+        kept = []
+        for rel in dict.fromkeys(b"".join(chunks).decode().splitlines()):
+            target = _inside(root, rel) if rel and rel.startswith(prefix) else None
+            if target is None:
+                if rel and not rel.startswith(prefix):
+                    kept.append(rel)
+                continue
+            if target.is_symlink():  # the project writes no links: one here is not its own
+                continue
+            if target.is_file():
+                target.unlink()
+            elif rel.endswith("/") and target.is_dir():
+                shutil.rmtree(target)
+            else:
+                continue
+            removed.append(target)
+        for folder in sorted({p.parent for p in removed}, key=lambda p: len(p.parts), reverse=True):
+            while folder != root and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+                folder.rmdir()  # emptied by the removal (always inside root: each target is)
+                folder = folder.parent
+        os.ftruncate(fd, 0)
+        os.write(fd, "".join(f"{rel}\n" for rel in kept).encode())  # (O_APPEND: at the new end, 0)
     return removed
 
 

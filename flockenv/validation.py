@@ -18,7 +18,10 @@ def real(name: str, value: Any, *, positive: bool = False, nonnegative: bool = F
     [``low``, ``high``] (open ends with ``open_low`` / ``open_high``)."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an int beyond any float
+        v = math.inf if value > 0 else -math.inf
     if math.isnan(v) or (finite and math.isinf(v)):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     if positive and not v > 0:
@@ -46,8 +49,10 @@ def optional_real(name: str, value: Any, **bounds: Any) -> float | None:
 
 
 def integer(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``; ``ValueError`` naming ``name`` for a fraction, a bool or a string."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not float(value).is_integer():
+    """``value`` as an int >= ``minimum``; ``ValueError`` naming ``name`` for a fraction, a bool or a string (a whole
+    float such as 5.0 passes and becomes 5: store the returned int)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or \
+            not (isinstance(value, numbers.Integral) or (math.isfinite(value) and float(value).is_integer())):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value!r}")

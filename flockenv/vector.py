@@ -189,7 +189,7 @@ class BatchedFlockingEnv(VecEnv):
                              f"got a list of {len(rows)}")
         for row in rows:
             check_reset_options(row if row is not None else {})
-        super().set_options(options)
+        super().set_options([row if row is not None else {} for row in rows])
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions

@@ -105,11 +105,11 @@ class NLDMPFConfig:
                              f"{type(self.weights).__name__} and {type(self.sqp).__name__}")
         check_qp_solver(self.qp_solver, self.sqp.hessian)
         check_workers(self.workers, self.qp_solver)
-        integer("horizon", self.horizon, 1)
+        object.__setattr__(self, "horizon", integer("horizon", self.horizon, 1))  # 5.0 -> 5
         real("epsilon", self.epsilon, positive=True)
         for name in ("d", "d_beta", "d_l", "dt"):  # None: the scenario's (dt: any)
             optional_real(name, getattr(self, name), positive=True)
-        integer("max_plan_age", self.max_plan_age, 0)
+        object.__setattr__(self, "max_plan_age", integer("max_plan_age", self.max_plan_age, 0))
 
     @classmethod
     def from_paper(cls, scenario: str = "obstacles", n_sqp: int | None = None, solver: str = "exact",

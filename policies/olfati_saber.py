@@ -329,9 +329,6 @@ class OlfatiSaber(FlockingPolicy):
         self._mass = cfg.mass if cfg.mass is not None else float(getattr(model, "mass", 1.0))
         self._inertia = cfg.inertia if cfg.inertia is not None else float(getattr(model, "inertia", 1.0))
         self._u_max = np.asarray(cfg.u_max if cfg.u_max is not None else model.u_max, dtype=float)
-        if not np.isclose(model.dt, cfg.dt):
-            warnings.warn(f"OlfatiSaber is configured for dt={cfg.dt} s, the env steps with dt={model.dt} s",
-                          stacklevel=2)
         for name in ("d", "r_c", "d_beta"):
             if not np.isclose(getattr(sc, name), getattr(cfg, name)):
                 warnings.warn(f"OlfatiSaber uses {name}={getattr(cfg, name)}, the scenario has "

@@ -89,12 +89,12 @@ class SQPSettings:
                       "slack_start": "zero", **overrides})
 
     def __post_init__(self) -> None:
-        integer("n_sqp", self.n_sqp, 1)
+        object.__setattr__(self, "n_sqp", integer("n_sqp", self.n_sqp, 1))  # 10.0 -> 10
         optional_real("tol", self.tol, positive=True)
         boolean("line_search", self.line_search)
         real("armijo_eta", self.armijo_eta, low=0.0, high=1.0, open_low=True, open_high=True)
         real("backtrack", self.backtrack, low=0.0, high=1.0, open_low=True, open_high=True)
-        integer("max_backtracks", self.max_backtracks, 0)
+        object.__setattr__(self, "max_backtracks", integer("max_backtracks", self.max_backtracks, 0))
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
         if self.bfgs_update not in ("damped", "halving"):

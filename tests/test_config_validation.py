@@ -61,6 +61,8 @@ def test_good_values_pass_and_keep_their_type():
     assert OlfatiSaberConfig.from_paper().saturate is True
     assert BernoulliLossNetwork(np.float64(0.3)).p == 0.3 and DelayedNetwork(np.int64(2)).delay == 2
     assert SQPSettings(n_sqp=np.int64(3), tol=None).n_sqp == 3
+    config = NLDMPFConfig(horizon=5.0, sqp=SQPSettings(n_sqp=10.0))  # whole floats become ints, stored so
+    assert type(config.horizon) is int and type(config.sqp.n_sqp) is int
     assert CostWeights(input_weight=np.array([0.2, 0.1])).q_rep == 1.0
     assert real("x", np.float32(2.5), positive=True) == 2.5 and integer("k", 4.0, 0) == 4
     assert boolean("b", np.bool_(True)) is True and real_sequence("w", [1, 2]) == (1.0, 2.0)

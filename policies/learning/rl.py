@@ -133,18 +133,19 @@ class TrainConfig:
                               ("n_epochs", 1), ("buffer_size", 1), ("learning_starts", 0), ("gradient_steps", 1),
                               ("eval_freq", 0), ("eval_episodes", 1), ("checkpoint_freq", 0),
                               ("final_eval_episodes", 0), ("torch_threads", 1), ("critic_warmup", 0)):
-            integer(name, getattr(self, name), minimum)
+            setattr(self, name, integer(name, getattr(self, name), minimum))
         for name in ("n_agents", "episode_steps"):
             if getattr(self, name) is not None:
-                integer(name, getattr(self, name), 1)
+                setattr(self, name, integer(name, getattr(self, name), 1))
         real("learning_rate", self.learning_rate, positive=True)
         real("gamma", self.gamma, low=0.0, high=1.0, open_low=True)
         real("gae_lambda", self.gae_lambda, low=0.0, high=1.0)
         real("clip_range", self.clip_range, positive=True)
         real("ent_coef", self.ent_coef, nonnegative=True)
         real("log_std_init", self.log_std_init)
-        if not self.net_arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in self.net_arch):
-            raise ValueError(f"net_arch must be one or more layer widths >= 1, got {self.net_arch}")
+        if isinstance(self.net_arch, (str, bytes)) or not self.net_arch:
+            raise ValueError(f"net_arch must be one or more layer widths >= 1, got {self.net_arch!r}")
+        self.net_arch = [integer("net_arch", w, 1) for w in self.net_arch]
         for n in self.curriculum_agents:
             integer("curriculum_agents", n, 1)
         try:  # the env's settings (scenario_options, reward, dt, n_agents, ...), checked now

@@ -184,3 +184,33 @@ def test_compare_policies_given_twice_are_both_kept():
         ["nldmpf", "olfati-saber"]
     args = compare.parse_args(["--initial-states", "random", "--min-separation", "2", "--seed", "4"])
     assert (args.policies, args.initial_states, args.seed) == (["nldmpf", "olfati-saber"], "random", 4)
+
+
+def test_force_never_reaches_out_of_its_folder(tmp_path):
+    out = output_dir(tmp_path / "run")
+    outside = tmp_path / "outside" / "sub"
+    outside.mkdir(parents=True)
+    (outside / "victim.txt").write_text("not the project's")
+    (out / "link").symlink_to(tmp_path / "outside")
+    with open(out / MANIFEST_FILE, "a") as fh:  # a manifest tampered with (or written by a buggy tool)
+        fh.write(f"{outside / 'victim.txt'}\n../outside/sub/victim.txt\nlink/sub/victim.txt\nlink/\n")
+    write_json(out / "summary.json", {})
+    assert remove_written(out) == [out / "summary.json"]
+    assert (outside / "victim.txt").read_text() == "not the project's" and (out / "link").is_symlink()
+
+
+def test_concurrent_workers_never_lose_a_manifest_line(tmp_path):
+    out = output_dir(tmp_path / "run")
+    script = textwrap.dedent(f"""
+        import sys
+        from flockenv._atomic import write_json
+        for k in range(200):
+            write_json({str(out)!r} + f"/w{{sys.argv[1]}}_{{k}}.json", {{}})
+    """)
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(w)]) for w in range(3)]
+    for _ in range(20):  # a rewrite of the manifest while they append
+        write_json(out / "mine.json", {})
+        remove_written(out, under="nothing_here")
+    assert all(p.wait() == 0 for p in procs)
+    listed = set(written_paths(out))
+    assert {f"w{w}_{k}.json" for w in range(3) for k in range(200)} <= listed and "mine.json" in listed

@@ -399,6 +399,8 @@ def test_the_batched_env_checks_as_strictly_as_the_parallel_env():
         venv.set_options({"inital_states": "paper"})
     with pytest.raises(ValueError, match="one per row"):
         venv.set_options([{}] * 3)
+    venv.set_options(tuple({} for _ in range(8)))  # any sequence of one dict per row
+    venv.reset()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         venv.set_options({"something": 1})
