@@ -15,8 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from experiments.io import write_json
-
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {}
 """Benchmark sections by name; ``all`` runs every one of them."""
 
@@ -93,4 +91,6 @@ def write_results(out_dir: Path, results: dict[str, dict[str, Any]]) -> Path:
         except json.JSONDecodeError:
             print(f"warning: {path} is not valid JSON; overwriting it", file=sys.stderr)
     data.update(results)
+    from experiments.io import write_json  # (here: the other simulators' worker imports this module without flockenv)
+
     return write_json(path, data)

@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 from experiments.benchmark.common import format_table, load_average, section
-from experiments.io import jsonable
 
 
 def _time_sweep(workers: int, args: argparse.Namespace, out: Path) -> tuple[float, list[dict[str, Any]]]:
@@ -30,6 +29,8 @@ def bench_sweep(args: argparse.Namespace) -> dict[str, Any]:
     """Runs per second of ``compare --seeds S`` in this process and on a local Ray of each ``--sweep-workers``,
     alternating; the summaries must be the same (wall times aside; NaN of an empty metric compared as JSON's
     null)."""
+    from experiments.io import jsonable  # (here: the other simulators' worker imports this package without flockenv)
+
     load_before = load_average()
     timings: dict[int, list[float]] = {w: [] for w in (1, *args.sweep_workers)}
     summaries: dict[int, Any] = {}
