@@ -80,3 +80,13 @@ def test_benchmark_nldmpf_sections_time_both_qp_backends(tmp_path):
     assert scale["rows"][1]["x_real_time"] > 0 and "x real time" in scale["table"]
     with pytest.raises(SystemExit):
         benchmark.parse_args(["nldmpf", "--nldmpf-steps", "-1"])
+
+
+def test_the_worker_of_the_other_simulators_needs_no_flockenv():
+    """``benchmark compare --python PY``: PY has MPE2 and VMAS, not flockenv's dependencies (numba, cvxpy, ...)."""
+    import subprocess
+
+    missing = ("numba", "flockenv", "policies", "scipy", "cvxpy", "pettingzoo")
+    code = (f"import sys\nfor m in {missing!r}: sys.modules[m] = None  # as if not installed\n"
+            "from experiments.benchmark.cli import main\nfrom experiments.benchmark.others import worker_loop\n")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
