@@ -11,6 +11,7 @@ seconds per second of video. The README's GIF is ``--out docs/flock.gif --fps 10
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from flockenv.animation import AnimationResult, Trajectory, write_animation
@@ -27,6 +28,12 @@ def main(argv: list[str] | None = None) -> AnimationResult:
     parser.add_argument("--force", action="store_true", help="overwrite an existing file")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    for name in ("fps", "speedup"):
+        if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+            parser.error(f"--{name} must be a positive, finite number, got {getattr(args, name)}")
+    if not (math.isfinite(args.trail) and args.trail >= 0) or args.panel_px < 16:
+        parser.error(f"--trail must be a finite number of seconds >= 0 and --panel-px >= 16, got {args.trail}, "
+                     f"{args.panel_px}")
     for path in args.trajectories:
         if not path.is_file():
             parser.error(f"no trajectory file {path}")

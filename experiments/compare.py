@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from experiments.io import json_float, output_dir, save_figure, write_csv, write_json, write_npz
+from experiments.io import claim_output_dir, json_float, save_figure, write_csv, write_json, write_npz
 from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv.metrics import SUMMARY_FIELDS
@@ -462,7 +462,7 @@ def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
     duration = QUICK_DURATION if args.quick and args.duration is None else args.duration
     specs = expand_specs(args.policies, args.solver)
-    out = output_dir(args.out, args.force, args.resume)
+    out = claim_output_dir(args.out, args.force, args.resume)
     progress = not args.no_progress
     if args.seeds > 0 or args.perturb is not None:
         run_study(args, specs, duration, out, progress)

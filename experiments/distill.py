@@ -42,7 +42,7 @@ from importlib import resources
 from pathlib import Path
 
 import flockenv
-from experiments.io import output_dir
+from experiments.io import claim_output_dir
 from experiments.nldmpf_cli import add_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies.learning.distillation import (  # noqa: F401 - the script's names for the library's
@@ -134,7 +134,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
 
 def main(argv: list[str] | None = None) -> Path:
     args, cfg = parse_args(argv)
-    out = output_dir(args.out, args.force, args.resume)
+    out = claim_output_dir(args.out, args.force, args.resume)
     start = time.perf_counter()
     path = distill(cfg, out, sweep_mapper(out, args.workers, args.address, args.resume, not args.no_progress),
                    args.resume)

@@ -86,6 +86,16 @@ def output_dir(path: str | os.PathLike, force: bool = False, resume: bool = Fals
     return candidate
 
 
+def claim_output_dir(path: str | os.PathLike, force: bool = False, resume: bool = False) -> Path:
+    """:func:`output_dir` for a script: a folder that cannot be used ends the run with one line on stderr naming
+    why (exit status 2, as the scripts' other argument errors), not a traceback."""
+    try:
+        return output_dir(path, force, resume)
+    except ValueError as err:
+        print(f"{Path(sys.argv[0]).name}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def _claim(folder: Path, exclusive: bool) -> bool:
     """Create the folder's claim file; False if ``exclusive`` and another run holds it."""
     try:

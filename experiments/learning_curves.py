@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from experiments.compare import confidence_interval
-from experiments.io import output_dir, save_figure, write_csv
+from experiments.io import claim_output_dir, save_figure, write_csv
 
 CURVE_METRICS = ("mean_reward", "J_q_final", "min_d_a", "min_d_o", "t_o", "rms_input")
 """The evaluation columns aggregated over seeds (those an evaluation row has)."""
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> Path:
     if any(len(pair) != 2 or not pair[0] for pair in pairs):
         parser.error("each sweep is LABEL=FOLDER")
     curves = {label: learning_curves(sweep_evaluations(folder)) for label, folder in pairs}
-    out = output_dir(args.out, args.force)
+    out = claim_output_dir(args.out, args.force)
     csv_path, png_path = write_learning_curves(curves, out)
     for label, rows in curves.items():
         last = rows[-1]

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
+from experiments.io import claim_output_dir, json_float, save_figure, write_csv, write_json
 from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
@@ -128,7 +128,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
-    out = output_dir(args.out, args.force, args.resume)
+    out = claim_output_dir(args.out, args.force, args.resume)
     options = nldmpf_options(args)
     extra = {"nldmpf": options} if options else {}  # absent by default: sweeps written before it still resume
     runs = [Run(f"{name}_p{p:g}_delay{delay}", {"name": name, "p": p, "delay": delay, "duration": args.duration,

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.io import json_float, output_dir, save_figure, write_csv, write_json
+from experiments.io import claim_output_dir, json_float, save_figure, write_csv, write_json
 from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies import NLDMPF, NLDMPFConfig
@@ -36,7 +36,10 @@ PAPER_JQ_FINAL = {1: 0.24, 3: 0.18, 10: 0.0, 100: 0.0}
 
 
 def value_at(t: np.ndarray, series: np.ndarray, time: float) -> float:
-    """The series at the sample nearest to ``time``."""
+    """The series at the sample nearest to ``time``; NaN if the run ended before ``time`` (never the last value
+    under another time's name)."""
+    if time > t[-1] + 1e-9:
+        return float("nan")
     return float(series[int(np.argmin(np.abs(t - time)))])
 
 
@@ -157,7 +160,7 @@ def main(argv: list[str] | None = None) -> Path:
         parser.error(f"--duration must be a positive, finite number of seconds, got {args.duration}")
     if args.tol is not None and not np.isfinite(args.tol):
         parser.error(f"--tol must be a finite number, got {args.tol}")
-    out = output_dir(args.out, args.force, args.resume)
+    out = claim_output_dir(args.out, args.force, args.resume)
     solvers = SOLVERS if args.solver == "both" else (args.solver,)
     tol = OWN_TOL if args.tol is None else (args.tol if args.tol > 0 else None)
     rows = run(args.n_sqp, args.duration, tol, not args.no_progress, solvers, args.startup, folder=out / "runs",

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import flockenv
-from experiments.io import output_dir, remove_written, write_csv
+from experiments.io import claim_output_dir, remove_written, write_csv
 from experiments.learning_curves import learning_curves, seed_table, write_learning_curves
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies.learning.rl import (  # noqa: F401 - the script's names for the library's
@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> Path:
         cfg.stages()
     except ValueError as err:
         p.error(str(err))
-    out = output_dir(a.out, a.force, a.resume)
+    out = claim_output_dir(a.out, a.force, a.resume)
     if a.seeds is not None:
         results = train_seeds(cfg, a.seeds, out, a.workers, a.address, a.resume)
         for row in seed_table(results):

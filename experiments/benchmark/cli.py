@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -64,9 +65,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    for name in ("nldmpf_steps", "nldmpf_scale_steps"):
+    for name in ("nldmpf_steps", "nldmpf_scale_steps", "student_steps", "robots_per_swarm", "sweep_seeds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.steps < 0:
+        parser.error(f"--steps must be >= 0 (0: scaled with N), got {args.steps}")
+    for name in ("sizes", "scale_sizes", "batch_sizes", "vmas_batch_sizes", "n_sqp", "sweep_workers"):
+        if min(getattr(args, name)) < 1:
+            parser.error(f"--{name.replace('_', '-')} must all be >= 1, got {getattr(args, name)}")
+    for name in ("min_time", "sweep_duration"):
+        if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+            parser.error(f"--{name.replace('_', '-')} must be a positive, finite number of seconds, "
+                         f"got {getattr(args, name)}")
     if min(args.nldmpf_workers) < 1:
         parser.error(f"--nldmpf-workers must be >= 1, got {args.nldmpf_workers}")
     if min(args.nldmpf_sizes) < 1:

@@ -214,3 +214,40 @@ def test_concurrent_workers_never_lose_a_manifest_line(tmp_path):
     assert all(p.wait() == 0 for p in procs)
     listed = set(written_paths(out))
     assert {f"w{w}_{k}.json" for w in range(3) for k in range(200)} <= listed and "mine.json" in listed
+
+
+def test_a_folder_that_cannot_be_used_ends_a_script_with_one_line(tmp_path, capsys):
+    mine = tmp_path / "thesis"
+    mine.mkdir()
+    (mine / "chapter.tex").write_text("precious")
+    with pytest.raises(SystemExit) as stop:
+        compare.main(["--seeds", "1", "--resume", "--out", str(mine)])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error: --resume works on an output folder of an earlier run" in err[0]
+    assert sorted(p.name for p in mine.iterdir()) == ["chapter.tex"]
+
+
+@pytest.mark.parametrize(("module", "argv", "message"), [
+    ("benchmark", ["env", "--steps", "-5"], "--steps must be >= 0"),
+    ("benchmark", ["env", "--sizes", "0"], "--sizes must all be >= 1"),
+    ("benchmark", ["vector", "--min-time", "nan"], "--min-time must be a positive"),
+    ("benchmark", ["student", "--student-steps", "0"], "--student-steps must be >= 1"),
+    ("animate", ["x.npz", "--fps", "0"], "--fps must be a positive"),
+    ("animate", ["x.npz", "--speedup", "inf"], "--speedup must be a positive"),
+])
+def test_script_values_are_checked_before_anything_runs(module, argv, message, capsys):
+    from experiments import animate
+    from experiments.benchmark import cli
+
+    with pytest.raises(SystemExit):
+        (cli.parse_args if module == "benchmark" else animate.main)(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_sqp_iterations_reports_no_value_after_the_run_ended():
+    from experiments.sqp_iterations import value_at
+
+    t, jq = np.arange(4) * 0.3, np.array([4.0, 3.0, 2.0, 1.0])
+    assert value_at(t, jq, 0.6) == 2.0 and value_at(t, jq, 0.9) == 1.0
+    assert np.isnan(value_at(t, jq, 5.0))  # a 0.9 s run has no J_q at 5 s (it said 1.0)
