@@ -45,19 +45,7 @@ import flockenv
 from experiments.io import claim_output_dir
 from experiments.nldmpf_cli import add_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
-from policies.learning.distillation import (  # noqa: F401 - the script's names for the library's
-    EVAL_SEEDS_BELOW,
-    SAFETY_LOSSES,
-    TARGETS,
-    DistillConfig,
-    distill,
-    expert_episode,
-    fit_student,
-    intrusion_excess,
-    load_data,
-    predicted_intrusion,
-    safety_finetune,
-)
+from policies.learning.distillation import SAFETY_LOSSES, TARGETS, DistillConfig, distill
 from policies.student import read_student, save_student
 
 

@@ -45,24 +45,7 @@ import flockenv
 from experiments.io import claim_output_dir, remove_written, write_csv
 from experiments.learning_curves import learning_curves, seed_table, write_learning_curves
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
-from policies.learning.rl import (  # noqa: F401 - the script's names for the library's
-    ALGOS,
-    STUDENT_STATS_COUNT,
-    SUMMARY_KEYS,
-    CriticWarmupCallback,
-    EpisodeMetricsCallback,
-    FlockingEvalCallback,
-    LinearSchedule,
-    TqdmCallback,
-    TrainConfig,
-    baseline_returns,
-    evaluate_sb3,
-    final_comparison,
-    json_kwargs,
-    make_model,
-    make_venv,
-    train,
-)
+from policies.learning.rl import ALGOS, TrainConfig, train
 
 
 def parse_value(text: str) -> Any:

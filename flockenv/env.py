@@ -259,10 +259,9 @@ class FlockingEnv(ParallelEnv, EzPickle):
             if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
                 raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
             core.generators[0] = np.random.default_rng(seed)
-        if options is not None and not isinstance(options, dict):
-            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        check_reset_options(options or {})
-        core.reset(np.zeros(1, dtype=np.int64), [(options or {}).get("initial_states")])
+        options = {} if options is None else options
+        check_reset_options(options)  # a dict, with known keys
+        core.reset(np.zeros(1, dtype=np.int64), [options.get("initial_states")])
         self._started = True
         self.agents = list(self.possible_agents)
         self._states_log = [core.x.copy()]

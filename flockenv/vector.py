@@ -187,9 +187,10 @@ class BatchedFlockingEnv(VecEnv):
         if len(rows) != self.num_envs:
             raise ValueError(f"set_options takes one dict for every row or a list of {self.num_envs} (one per row), "
                              f"got a list of {len(rows)}")
+        rows = [{} if row is None else row for row in rows]
         for row in rows:
-            check_reset_options(row if row is not None else {})
-        super().set_options([row if row is not None else {} for row in rows])
+            check_reset_options(row)
+        super().set_options(rows)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions

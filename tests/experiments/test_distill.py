@@ -11,6 +11,7 @@ import flockenv  # noqa: E402
 from experiments import compare, distill, train_rl  # noqa: E402
 from flockenv.dynamics import make_dynamics  # noqa: E402
 from policies.learned import RandomPolicy, ZeroPolicy  # noqa: E402
+from policies.learning import distillation  # noqa: E402
 from policies.rollout import run_episode  # noqa: E402
 from policies.student import load_student  # noqa: E402
 
@@ -39,7 +40,7 @@ def test_config_is_checked_before_any_episode(capsys):
     settings = rounds.episode_settings(1)
     assert settings == rounds.episode_settings(1) and settings != rounds.episode_settings(2)  # seeded by round
     assert settings[0]["initial_states"] == "paper" and settings[0]["scenario_options"] == {}
-    assert all(s["seed"] >= distill.EVAL_SEEDS_BELOW for s in settings)  # never compare's --seeds 0, 1, ...
+    assert all(s["seed"] >= distillation.EVAL_SEEDS_BELOW for s in settings)  # never compare's --seeds 0, 1, ...
     assert all(8 <= s["scenario_options"]["n_agents"] <= 40 for s in settings[1:])
     assert sum("obstacles" in s["scenario_options"] for s in settings) == 3  # every other random episode
     assert [rounds.beta(r) for r in range(4)] == [1.0, 0.5, 0.25, 0.125]
@@ -65,14 +66,14 @@ def test_predicted_intrusion_by_hand_and_against_eq30():
     obs[:, 0] = 1.0  # v = 1 m/s, omega = 0
     obs[:, 2:8] = [3.0, 0.0, -1.0, 0.0, (3.0 - 7.0) / 7.0, 1.0]  # a standing neighbour 3 m straight ahead
     u = torch.tensor([[0.0, 0.0], [-1.0, 0.0]])  # coast, or brake at F_max
-    got = distill.predicted_intrusion(torch.from_numpy(obs), u, model, 6, 2.0, 5)
+    got = distillation.predicted_intrusion(torch.from_numpy(obs), u, model, 6, 2.0, 5)
     # coasting: |p - q(k)| = 3 - 0.3 k = 2.7, 2.4, 2.1, 1.8, 1.5 -> 0.2^2 + 0.5^2; braking: q(k) = 0.3, 0.51, 0.63,
     # 0.66, 0.60 (eq. 30: q+ = q + T v, v+ = v + T F / M), never within 2 m
     np.testing.assert_allclose(got.numpy(), [0.29, 0.0], atol=1e-5)
-    excess = distill.intrusion_excess(torch.from_numpy(obs), u, u.flip(0), model, cfg)
+    excess = distillation.intrusion_excess(torch.from_numpy(obs), u, u.flip(0), model, cfg)
     np.testing.assert_allclose(excess.numpy(), [0.29, 0.0], atol=1e-5)  # only where the student is less safe
     beyond = torch.tensor([[3.0, 0.0]], requires_grad=True)  # saturated to F_max = 1 (speeding up) ...
-    loss = distill.predicted_intrusion(torch.from_numpy(obs[:1]), beyond, model, 6, 2.0, 5).sum()
+    loss = distillation.predicted_intrusion(torch.from_numpy(obs[:1]), beyond, model, 6, 2.0, 5).sum()
     loss.backward()
     assert loss.item() > 0.29 and beyond.grad[0, 0] > 0  # ... its gradient still says: less force is safer
 
@@ -89,8 +90,8 @@ def test_predicted_intrusion_by_hand_and_against_eq30():
         for _ in range(4):
             x = model.step(x, np.stack([np.clip(ui, -1, 1), np.zeros(2)]))
             want += max(0.0, 4.0 - np.linalg.norm(x[1, :2] - x[0, :2])) ** 2
-        got = distill.predicted_intrusion(torch.from_numpy(flat), torch.tensor(ui[None], dtype=torch.float32), model,
-                                          6, 4.0, 4)
+        got = distillation.predicted_intrusion(torch.from_numpy(flat), torch.tensor(ui[None], dtype=torch.float32),
+                                               model, 6, 4.0, 4)
         np.testing.assert_allclose(got.numpy(), [want], rtol=1e-4, atol=1e-5)
         hits += want > 0
     assert hits >= 3  # most of these starts pass within 4 m: the comparison is not of zeros

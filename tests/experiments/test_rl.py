@@ -19,6 +19,7 @@ import flockenv  # noqa: E402
 from experiments import compare, train_rl  # noqa: E402
 from flockenv.vector import BatchedFlockingEnv  # noqa: E402
 from policies.learned import RandomPolicy, SB3Policy, ZeroPolicy  # noqa: E402
+from policies.learning import rl  # noqa: E402
 
 SMALL = {"scenario": "free_flocking", "n_agents": 4, "initial_states": "random"}
 
@@ -158,16 +159,16 @@ def test_learned_policy_beats_zero_and_random(tmp_path):
     cfg = train_rl.TrainConfig(seed=0, **ACCEPTANCE)
     path = train_rl.train(cfg, tmp_path)
     env_kwargs = cfg.env_kwargs()
-    learned = np.mean(train_rl.baseline_returns(SB3Policy.load(path), env_kwargs, 20, seed=1000))
-    zero = np.mean(train_rl.baseline_returns(ZeroPolicy(), env_kwargs, 20, seed=1000))
-    random = np.mean(train_rl.baseline_returns(RandomPolicy(0), env_kwargs, 20, seed=1000))
+    learned = np.mean(rl.baseline_returns(SB3Policy.load(path), env_kwargs, 20, seed=1000))
+    zero = np.mean(rl.baseline_returns(ZeroPolicy(), env_kwargs, 20, seed=1000))
+    random = np.mean(rl.baseline_returns(RandomPolicy(0), env_kwargs, 20, seed=1000))
     assert learned > max(zero, random) + MARGIN, (learned, zero, random)
 
 
 def test_training_venv_is_the_batched_env_with_every_option():
     cfg = train_rl.TrainConfig(scenario="free_flocking", n_envs=2, n_agents=6, episode_steps=30,
                                scenario_options={"position_noise": 0.1, "actuator_noise": 0.2})
-    venv = train_rl.make_venv(cfg, 6, 2, seed=11)
+    venv = rl.make_venv(cfg, 6, 2, seed=11)
     assert isinstance(venv.venv, BatchedFlockingEnv) and venv.num_envs == 12
     assert venv.venv.settings.position_noise == 0.1 and venv.venv.settings.actuator_noise == 0.2
     with pytest.raises(TypeError):
@@ -204,8 +205,8 @@ def test_ppo_from_a_student_starts_with_its_actions(tmp_path):
                                                                                 "env_kwargs": layout})
     cfg = tiny_config(max_neighbours=4, init_student=str(path))
     assert cfg.net_arch == [32, 32]  # the student's shape
-    venv = train_rl.make_venv(cfg, 4, 2, seed=0)
-    model = train_rl.make_model(cfg, venv, None)
+    venv = rl.make_venv(cfg, 4, 2, seed=0)
+    model = rl.make_model(cfg, venv, None)
     obs = np.random.default_rng(0).normal(size=(5, spec.obs_dim)).astype(np.float32)
     actions, _ = model.predict(venv.normalize_obs(obs), deterministic=True)
     np.testing.assert_allclose(actions, load_student(path).act_batch(obs), rtol=1e-6, atol=1e-6)
@@ -219,7 +220,7 @@ def test_critic_warmup_trains_the_critic_only(tmp_path):
     import torch
 
     cfg = tiny_config(total_timesteps=256, critic_warmup=256, eval_freq=0, checkpoint_freq=0, final_eval_episodes=0)
-    initial = train_rl.make_model(cfg, train_rl.make_venv(cfg, 4, 2, seed=0), None).policy.state_dict()
+    initial = rl.make_model(cfg, rl.make_venv(cfg, 4, 2, seed=0), None).policy.state_dict()
     trained = PPO.load(train_rl.train(cfg, tmp_path)).policy.state_dict()
     actor = [k for k in initial if k.startswith(("mlp_extractor.policy_net", "action_net", "log_std"))]
     critic = [k for k in initial if k.startswith(("mlp_extractor.value_net", "value_net"))]
