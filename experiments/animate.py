@@ -14,7 +14,7 @@ import argparse
 import math
 from pathlib import Path
 
-from flockenv.animation import AnimationResult, Trajectory, write_animation
+from flockenv.animation import AnimationResult, Trajectory, check_compatible, write_animation
 
 
 def main(argv: list[str] | None = None) -> AnimationResult:
@@ -37,9 +37,21 @@ def main(argv: list[str] | None = None) -> AnimationResult:
     for path in args.trajectories:
         if not path.is_file():
             parser.error(f"no trajectory file {path}")
-    if args.out.exists() and not args.force:
-        parser.error(f"{args.out} exists; pass --force to overwrite it")
-    runs = [Trajectory.from_npz(p) for p in args.trajectories]
+    if args.out.suffix.lower() not in (".mp4", ".gif"):
+        parser.error(f"--out must end in .mp4 or .gif, got {args.out.name!r}")
+    if args.out.is_dir() or (args.out.exists() and not args.force):
+        parser.error(f"--out {args.out} exists; pass --force to overwrite it" if not args.out.is_dir() else
+                     f"--out {args.out} is a folder; give the path of an .mp4 or .gif")
+    if args.out.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            parser.error("--out .mp4 needs imageio-ffmpeg (pip install -e '.[animation]'); or write a .gif")
+    try:
+        runs = [Trajectory.from_npz(p) for p in args.trajectories]
+        check_compatible(runs)
+    except (ValueError, KeyError) as err:
+        parser.error(str(err))
     result = write_animation(runs, args.out, fps=args.fps, speedup=args.speedup, trail_s=args.trail,
                              panel_px=args.panel_px, progress=not args.no_progress)
     print(f"{result.frames} frames ({result.size[0]} x {result.size[1]} px) in {result.seconds:.1f} s "

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from experiments.io import claim_output_dir, json_float, save_figure, write_csv, write_json, write_npz
+from experiments.io import claim_output_dir, json_float, save_figure, usage_error, write_csv, write_json, write_npz
 from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv.metrics import SUMMARY_FIELDS
@@ -357,7 +357,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seeds", type=int, default=0, help="Monte Carlo over this many random initial states")
     parser.add_argument("--perturb", type=float, default=None, metavar="SIGMA",
                         help="spread over --perturb-seeds starts: the paper's initial positions + N(0, SIGMA^2) [m]")
-    parser.add_argument("--perturb-seeds", type=int, default=8, help="number of perturbed starts (default 8)")
+    parser.add_argument("--perturb-seeds", type=int, default=None, help="number of perturbed starts (default 8)")
     parser.add_argument("--duration", type=float, default=None, help="simulated time [s] (default: scenario's, 300)")
     parser.add_argument("--transient-skip", type=float, default=5.0, help="seconds left out of min_d_a")
     parser.add_argument("--quick", action="store_true", help=f"a {QUICK_DURATION:.0f} s run for smoke tests")
@@ -377,6 +377,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                             (not study and (args.initial_states or "paper") == "paper")):
         parser.error("--min-separation spaces random starts; the paper's start (and --perturb's) is fixed: "
                      "use it with --initial-states random or --seeds")
+    if args.perturb_seeds is not None and args.perturb is None:
+        parser.error("--perturb-seeds counts the starts of a --perturb study; give --perturb SIGMA")
+    args.perturb_seeds = 8 if args.perturb_seeds is None else args.perturb_seeds
     if not study and (args.workers > 1 or args.address is not None):
         parser.error("--workers and --address run a --seeds or --perturb study; a single comparison is one run "
                      "per policy")
@@ -412,6 +415,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         except ImportError:
             parser.error("--animate writes an MP4 and needs imageio-ffmpeg: pip install -e '.[animation]'")
     return args
+
+
+def check_rows(specs: list[str], scenario: str, study: bool, nldmpf: dict[str, Any] | None = None) -> list[str]:
+    """The rows' names of ``specs`` (each policy made, so that a model that does not load fails here), checked as
+    the run will (:func:`unique_row_names` for a comparison; distinct names and file names for a study): call it
+    before the output folder is claimed. ``ValueError`` (or the loader's ``OSError``) says what is wrong."""
+    names = [make_policy(spec, scenario, nldmpf).name for spec in specs]
+    if not study:
+        return unique_row_names(names)
+    twice = sorted({name for name in names if names.count(name) > 1})
+    if twice:
+        raise ValueError(f"policies {twice} appear more than once: name each one, NAME=SPEC")
+    check_file_names(names)
+    return names
 
 
 def run_study(args: argparse.Namespace, specs: list[str], duration: float | None, out: Path, progress: bool) -> None:
@@ -462,6 +479,10 @@ def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
     duration = QUICK_DURATION if args.quick and args.duration is None else args.duration
     specs = expand_specs(args.policies, args.solver)
+    try:  # every model loads and the rows' names are fine, before the folder is claimed
+        check_rows(specs, args.scenario, args.seeds > 0 or args.perturb is not None, nldmpf_options(args))
+    except (ValueError, OSError, KeyError) as err:
+        usage_error(f"--policies: {err}")
     out = claim_output_dir(args.out, args.force, args.resume)
     progress = not args.no_progress
     if args.seeds > 0 or args.perturb is not None:

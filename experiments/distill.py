@@ -24,8 +24,10 @@ Every episode is a run of a sweep (:mod:`experiments.sweep`: ``--workers N`` on 
 samples in ``OUT/data/KEY.npz``; the student of each round is ``OUT/students/round_R.npz`` (+ ``.json``), the
 fine-tuned one ``OUT/students/safety.npz``, the last of them also ``OUT/student.npz``; ``OUT/distill.json``
 records every round (samples, beta, losses, the episodes' metrics and collisions, wall times) and the
-fine-tuning. ``--ship`` also writes the final student into the package
-(``policies/data/distilled_<scenario>``, what :func:`policies.learned.pretrained` loads).
+fine-tuning. ``--ship`` also writes the final student into the package source tree
+(``policies/data/distilled_<scenario>``, what :func:`policies.student.pretrained` loads), replacing the shipped
+student: it refuses, before the first episode, unless ``policies`` is a writable source checkout (inside a git
+work tree, not site-packages) and the files it would replace are the project's own students; commit them yourself.
 
 The shipped students (``--workers 2`` on two cores), then a smoke run:
 
@@ -37,16 +39,46 @@ The shipped students (``--workers 2`` on two cores), then a smoke run:
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
 import time
 from importlib import resources
 from pathlib import Path
 
 import flockenv
 from experiments.io import claim_output_dir
-from experiments.nldmpf_cli import add_nldmpf_arguments, nldmpf_options
+from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from policies.learning.distillation import SAFETY_LOSSES, TARGETS, DistillConfig, distill
-from policies.student import read_student, save_student
+from policies.student import STUDENT_FORMAT, read_student, save_student
+
+SHIPPED_NAME = "distilled"
+"""The ``name`` in the JSON of the project's shipped students (``policies/data/distilled_<scenario>``)."""
+
+
+def ship_target(scenario: str, folder: str | Path | None = None) -> Path:
+    """The stem ``--ship`` writes (``policies/data/distilled_<scenario>``, or in ``folder``), once it is safe to:
+    the folder is writable and inside a git work tree (a source checkout, not site-packages), and any file there of
+    that stem is one of the project's shipped students. Raises ValueError otherwise."""
+    folder = Path(str(resources.files("policies").joinpath("data")) if folder is None else folder).resolve()
+    stem = folder / f"distilled_{scenario}"
+    if {"site-packages", "dist-packages"} & set(folder.parts) or not any(
+            (parent / ".git").exists() for parent in folder.parents):
+        raise ValueError(f"--ship writes into the package source tree, but {folder} is not in a source checkout "
+                         f"(a git work tree, installed with pip install -e .); use the student in --out instead")
+    if not os.access(folder, os.W_OK):
+        raise ValueError(f"--ship: {folder} is not writable")
+    meta_path = stem.with_suffix(".json")
+    if meta_path.exists() or stem.with_suffix(".npz").exists():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            meta = None
+        if not (isinstance(meta, dict) and meta.get("format") == STUDENT_FORMAT and meta.get("name") == SHIPPED_NAME):
+            raise ValueError(f"--ship would overwrite {stem}.npz/.json, which is not a shipped student "
+                             f"(format {STUDENT_FORMAT}, name {SHIPPED_NAME!r} in {meta_path.name})")
+    return stem
 
 
 def sweep_mapper(out: Path, workers: int, address: str | None, resume: bool, progress: bool):
@@ -94,12 +126,14 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
     add_nldmpf_arguments(p)
     p.add_argument("--quick-train", action="store_true", help="300 gradient steps per round (smoke runs)")
     p.add_argument("--ship", action="store_true",
-                   help="also write the student into the package (policies/data/distilled_<scenario>)")
+                   help="also write the student into the package source tree (policies/data/distilled_<scenario>, "
+                        "replacing the shipped one; a git checkout only)")
     p.add_argument("--out", default="results/distill")
     add_sweep_arguments(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     check_sweep_arguments(p, args)
+    check_nldmpf_arguments(p, args)
     if args.seed < 0:
         p.error(f"--seed must be >= 0, got {args.seed}")
     try:
@@ -117,11 +151,19 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
                             seed=args.seed, nldmpf=nldmpf_options(args))
     except ValueError as err:
         p.error(str(err))
+    if args.ship:
+        try:
+            ship_target(cfg.scenario)
+        except ValueError as err:
+            p.error(str(err))
     return args, cfg
 
 
 def main(argv: list[str] | None = None) -> Path:
     args, cfg = parse_args(argv)
+    if args.ship:
+        print(f"--ship: the final student will replace {ship_target(cfg.scenario)}.npz/.json in the package source "
+              f"tree (review and commit it yourself)", file=sys.stderr)
     out = claim_output_dir(args.out, args.force, args.resume)
     start = time.perf_counter()
     path = distill(cfg, out, sweep_mapper(out, args.workers, args.address, args.resume, not args.no_progress),
@@ -129,9 +171,8 @@ def main(argv: list[str] | None = None) -> Path:
     print(f"distilled in {time.perf_counter() - start:.0f} s")
     if args.ship:
         policy, spec, stats, meta = read_student(path)
-        shipped = save_student(Path(str(resources.files("policies").joinpath("data"))) /
-                               f"distilled_{cfg.scenario}", policy, spec, stats, {**meta, "name": "distilled"})
-        print(f"shipped as {shipped}")
+        shipped = save_student(ship_target(cfg.scenario), policy, spec, stats, {**meta, "name": SHIPPED_NAME})
+        print(f"shipped as {shipped} (in the package source tree: commit it)")
     print(f"student written to {path.resolve()} (compare it: python -m experiments.compare --policies nldmpf "
           f"olfati-saber {path} --scenario {cfg.scenario})")
     return path

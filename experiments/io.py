@@ -9,7 +9,7 @@ import os
 import socket
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from flockenv._atomic import (  # noqa: F401 - the writers' one home; experiments import them from here
     CLAIM_FILE,
@@ -92,8 +92,14 @@ def claim_output_dir(path: str | os.PathLike, force: bool = False, resume: bool 
     try:
         return output_dir(path, force, resume)
     except ValueError as err:
-        print(f"{Path(sys.argv[0]).name}: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        usage_error(str(err))
+
+
+def usage_error(message: str) -> NoReturn:
+    """End a script as ``argparse``'s ``parser.error`` does, for a problem found after parsing (a model file that
+    does not load, a folder that cannot be used): ``PROG: error: MESSAGE`` on stderr, exit status 2."""
+    print(f"{Path(sys.argv[0]).name}: error: {' '.join(str(message).split())}", file=sys.stderr)
+    raise SystemExit(2) from None
 
 
 def _claim(folder: Path, exclusive: bool) -> bool:

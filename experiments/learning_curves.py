@@ -121,7 +121,13 @@ def main(argv: list[str] | None = None) -> Path:
     pairs = [item.split("=", 1) for item in args.sweeps]
     if any(len(pair) != 2 or not pair[0] for pair in pairs):
         parser.error("each sweep is LABEL=FOLDER")
-    curves = {label: learning_curves(sweep_evaluations(folder)) for label, folder in pairs}
+    labels = [label for label, _ in pairs]
+    if len(set(labels)) != len(labels):  # one curve per label: a repeated one would drop a sweep
+        parser.error(f"each sweep needs a label of its own, got {labels}")
+    try:  # every sweep read before the folder is claimed
+        curves = {label: learning_curves(sweep_evaluations(folder)) for label, folder in pairs}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        parser.error(str(err))
     out = claim_output_dir(args.out, args.force)
     csv_path, png_path = write_learning_curves(curves, out)
     for label, rows in curves.items():

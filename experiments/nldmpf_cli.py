@@ -32,6 +32,8 @@ def nldmpf_options(args: Any) -> dict[str, Any]:
 
 def check_nldmpf_arguments(parser: Any, args: Any) -> None:
     """``parser.error`` naming the problem if ``--qp-solver`` and ``--nldmpf-workers`` do not go together."""
+    if args.nldmpf_workers < 1:
+        parser.error(f"--nldmpf-workers must be >= 1, got {args.nldmpf_workers}")
     try:
         nldmpf_options(args)
     except ValueError as err:

@@ -45,13 +45,15 @@ def run_case(name: str, p: float, delay: int, duration: float | None, safety_rad
     policy = make_policy(name, "obstacles", nldmpf, network=network, seed=seed)
     options = {"duration": duration} if duration is not None else {}
     env = make_env(policy, "obstacles", initial_states="paper", **options)
-    record = run_episode(env, policy, seed=seed, progress=progress, desc=f"{name} p={p} delay={delay}")
+    radius = None if safety_radius == env.reward_config.collision_radius else safety_radius  # None: the env's count
+    record = run_episode(env, policy, seed=seed, progress=progress, desc=f"{name} p={p} delay={delay}",
+                         safety_radius=radius)
     d_a = metrics.min_agent_distance_series(record.states, env.scenario.r_c)
     stats = record.policy_stats
     return {"policy": name, "loss": p, "delay_steps": delay, "delay_s": delay * env.dt,
             "min_d_a": record.summary["min_d_a"], "min_d_a_all": float(d_a.min()),
             "min_d_o": record.summary["min_d_o"], "t_o": record.summary["t_o"],
-            "collisions": int(np.sum(d_a < safety_radius)), "qp_failures": int(stats.get("qp_failures", 0)),
+            "collisions": record.summary["collisions"], "qp_failures": int(stats.get("qp_failures", 0)),
             "fallbacks": int(stats.get("fallbacks", 0)),
             "packets_lost": network.lost, "packets_sent": network.sent, "wall_time_s": record.wall_time_s}
 
@@ -123,6 +125,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--safety-radius must be a positive, finite distance, got {args.safety_radius}")
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
+    for name in ("policies", "loss", "delay"):  # a repeated value would be one case twice (one run file)
+        values = getattr(args, name)
+        if len(set(values)) != len(values):
+            parser.error(f"--{name} values must be distinct, got {values}")
+    for p in args.loss:
+        for delay in args.delay:
+            try:
+                make_network(p, delay)
+            except ValueError as err:
+                parser.error(f"--loss {p:g} with --delay {delay}: {err}")
     return args
 
 
@@ -144,7 +156,8 @@ def main(argv: list[str] | None = None) -> Path:
     print("".join(f"{c:>13}" for c in cols))
     for r in rows:
         print("".join(f"{r[c]:>13.3f}" if isinstance(r[c], float) else f"{r[c]!s:>13}" for c in cols))
-    print(f"\ncollisions: samples with a centre distance below {args.safety_radius} m; "
+    print(f"\ncollisions: samples with two centres closer than {args.safety_radius} m (after 5 s, or closer than "
+          "that pair started: flockenv.metrics.collision_counts); "
           f"min_d_a skips the first 5 s, min_d_a_all does not")
     print(f"results written to {out.resolve()}")
     return out

@@ -55,11 +55,13 @@ def parse_value(text: str) -> Any:
         return text
 
 
-def parse_pairs(pairs: list[str]) -> dict[str, Any]:
+def parse_pairs(pairs: list[str], option: str = "KEY=VALUE pairs") -> dict[str, Any]:
+    """``KEY=VALUE`` strings as a dict (the values as JSON where they parse, else strings); ``ValueError`` naming
+    ``option`` for a malformed one."""
     out = {}
     for pair in pairs:
-        if "=" not in pair:
-            raise SystemExit(f"expected KEY=VALUE, got {pair!r}")
+        if "=" not in pair or not pair.partition("=")[0]:
+            raise ValueError(f"{option} takes KEY=VALUE, got {pair!r}")
         key, value = pair.split("=", 1)
         out[key] = parse_value(value)
     return out
@@ -114,7 +116,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     values = {f.name: getattr(args, f.name) for f in fields(TrainConfig)}
     for name, value in values.items():
         if typing.get_origin(hints[name]) is dict:
-            values[name] = parse_pairs(value)
+            values[name] = parse_pairs(value, "--" + name.replace("_", "-"))
     return TrainConfig(**values)
 
 

@@ -6,8 +6,10 @@ the arithmetic, was the cost of a step. These kernels do the same arithmetic as 
 robots, compiled at their first call (about 5 s once; ``cache=True`` keeps the machine code in
 ``__pycache__`` for the next processes), so that a step costs what its arithmetic costs.
 They are private: :mod:`flockenv.neighbours`, :mod:`flockenv.observations`, :mod:`flockenv.rewards`,
-:mod:`flockenv.metrics` and :mod:`flockenv.core` call them, with their arrays bundled in NamedTuples
-(:class:`Sensing`, :class:`World`, :class:`Graph`, :class:`StepOutcome`, :class:`RewardWeights`). The
+:mod:`flockenv.metrics` and :mod:`flockenv.core` call them with plain arrays and numbers (a compiled
+function called with a NamedTuple pays about a microsecond per call to type it): :class:`World` and
+:class:`RewardWeights` hold a scenario's constants, unpacked into the calls by their callers, and
+:class:`Sensing` names :func:`flat_observations`' arguments inside it. The
 dynamics (eq. 30) are written in :mod:`flockenv.dynamics`, shared with the controllers; the loops here
 (:func:`unicycle_step`, :func:`double_integrator_step`) are their twins for the env's (M, n) rows, and
 :func:`actuate` is the core's saturation (eq. 16) with its counters.
@@ -30,6 +32,26 @@ import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True)
 _inline = numba.njit(cache=True, nogil=True, inline="always")  # helpers of the kernels, inlined into them
+
+# The flat observation's layout, read by :class:`flockenv.observations.FlatLayout` (its one public home). The
+# numbers live here because numba compiles a module's globals in as constants and its cache notices edits of
+# this file only: defined elsewhere, a change would leave stale machine code in ``__pycache__``.
+OWN_FEATURES = 2
+"""The own body features at the start: (v, omega) (the double integrator's velocity)."""
+NEIGHBOUR_FEATURES = 6
+"""Per neighbour in the flat observation: relative position (2), relative velocity (2), (|q_ij| - d)/d, mask."""
+NB_POSITION, NB_VELOCITY, NB_SPACING, NB_MASK = 0, 2, 4, 5
+"""Offsets within a neighbour's features (body frame)."""
+OBSTACLE_FEATURES = 4
+"""Per beta-agent in the flat observation: relative position (2), (|q_io| - d_beta)/d_beta, mask."""
+OB_POSITION, OB_SPACING, OB_MASK = 0, 2, 3
+"""Offsets within a beta-agent's features."""
+TARGET_FEATURES = 4
+"""Target part of the flat observation: look-ahead vector (eq. 17) (2), distance / 100 [m], mask."""
+TG_POSITION, TG_DISTANCE, TG_MASK = 0, 2, 3
+"""Offsets within the target's features."""
+TARGET_DISTANCE_SCALE = 100.0
+"""The target's distance is observed in units of this many metres."""
 
 
 @_jit
@@ -456,10 +478,10 @@ class World(NamedTuple):
 @_jit
 def flat_observations(q, velocity, cos, sin, own, nb_q, nb_velocity, nb_src, beta_dist, obstacles, target,
                       with_target, d, d_beta, d_l, r_beta, max_obstacles) -> np.ndarray:
-    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table); the arguments
-    are the fields of :class:`Sensing` and of :class:`World`, in their order: ``flat_observations(q, ...,
-    beta_dist, *world)`` (flat arguments: a compiled function called with a NamedTuple pays about a
-    microsecond per call to type it).
+    """The flat egocentric observation (M, 2 + 6K + 4K_o + 4) float32 (``FlockingEnv``'s table, laid out as
+    :class:`flockenv.observations.FlatLayout` says from this module's layout constants); the arguments are the
+    fields of :class:`Sensing` and of :class:`World`, in their order: ``flat_observations(q, ..., beta_dist,
+    *world)``.
 
     World-frame vectors w are turned into the body frame as ``(w_x c + w_y s, w_y c - w_x s)``. Neighbour
     distances are those of the sensed positions; the K_o nearest detected obstacles (by the true distances)
@@ -470,76 +492,49 @@ def flat_observations(q, velocity, cos, sin, own, nb_q, nb_velocity, nb_src, bet
     world = World(obstacles, target, with_target, d, d_beta, d_l, r_beta, max_obstacles)
     M, k = s.nb_src.shape
     ko = world.max_obstacles
-    out = np.zeros((M, 2 + 6 * k + 4 * ko + 4), dtype=np.float32)
+    ob_start = OWN_FEATURES + NEIGHBOUR_FEATURES * k
+    tg_start = ob_start + OBSTACLE_FEATURES * ko
+    out = np.zeros((M, tg_start + TARGET_FEATURES), dtype=np.float32)
     ob_idx, ob_mask = nearest_beta_rows(s.beta_dist, ko, world.r_beta)
     d, d_beta_scale = world.d, max(world.d_beta, 1e-9)
     obstacles = world.obstacles
     for m in range(M):
         c, sn = s.cos[m], s.sin[m]
         qx, qy = s.q[m, 0], s.q[m, 1]
-        out[m, 0] = s.own[m, 0]
-        out[m, 1] = s.own[m, 1]
+        for f in range(OWN_FEATURES):
+            out[m, f] = s.own[m, f]
         for n in range(k):
             j = s.nb_src[m, n]
             if j < 0:
                 continue  # a missing neighbour: zeros, mask 0
-            col = 2 + 6 * n
+            col = OWN_FEATURES + NEIGHBOUR_FEATURES * n
             wx, wy = s.nb_q[j, 0] - qx, s.nb_q[j, 1] - qy
-            out[m, col] = wx * c + wy * sn
-            out[m, col + 1] = wy * c - wx * sn
-            out[m, col + 4] = (np.sqrt(wx * wx + wy * wy) - d) / d
+            out[m, col + NB_POSITION] = wx * c + wy * sn
+            out[m, col + NB_POSITION + 1] = wy * c - wx * sn
+            out[m, col + NB_SPACING] = (np.sqrt(wx * wx + wy * wy) - d) / d
             wx, wy = s.nb_velocity[j, 0] - s.velocity[m, 0], s.nb_velocity[j, 1] - s.velocity[m, 1]
-            out[m, col + 2] = wx * c + wy * sn
-            out[m, col + 3] = wy * c - wx * sn
-            out[m, col + 5] = 1.0
+            out[m, col + NB_VELOCITY] = wx * c + wy * sn
+            out[m, col + NB_VELOCITY + 1] = wy * c - wx * sn
+            out[m, col + NB_MASK] = 1.0
         for n in range(ko):
             if not ob_mask[m, n]:
                 continue  # undetected (or no such obstacle): zeros, mask 0
             o = ob_idx[m, n]
             px, py, dist = _beta_agent(qx, qy, obstacles[o, 0], obstacles[o, 1], obstacles[o, 2])
-            col = 2 + 6 * k + 4 * n
+            col = ob_start + OBSTACLE_FEATURES * n
             wx, wy = px - qx, py - qy
-            out[m, col] = wx * c + wy * sn
-            out[m, col + 1] = wy * c - wx * sn
-            out[m, col + 2] = (dist - world.d_beta) / d_beta_scale
-            out[m, col + 3] = 1.0
+            out[m, col + OB_POSITION] = wx * c + wy * sn
+            out[m, col + OB_POSITION + 1] = wy * c - wx * sn
+            out[m, col + OB_SPACING] = (dist - world.d_beta) / d_beta_scale
+            out[m, col + OB_MASK] = 1.0
         if world.with_target:
             lx, ly, dist = _lookahead(qx, qy, world.target[0], world.target[1], world.d_l)
-            col = 2 + 6 * k + 4 * ko
             wx, wy = lx - qx, ly - qy
-            out[m, col] = wx * c + wy * sn
-            out[m, col + 1] = wy * c - wx * sn
-            out[m, col + 2] = dist / 100.0
-            out[m, col + 3] = 1.0
+            out[m, tg_start + TG_POSITION] = wx * c + wy * sn
+            out[m, tg_start + TG_POSITION + 1] = wy * c - wx * sn
+            out[m, tg_start + TG_DISTANCE] = dist / TARGET_DISTANCE_SCALE
+            out[m, tg_start + TG_MASK] = 1.0
     return out
-
-
-class Graph(NamedTuple):
-    """The proximity graph E(q) of M robots: edges (i, j) sorted by (i, j), their lengths, the degrees."""
-
-    pair_i: np.ndarray
-    pair_j: np.ndarray
-    pair_dist: np.ndarray
-    degree: np.ndarray
-
-
-class StepOutcome(NamedTuple):
-    """What a step's rewards depend on, per robot (M rows)."""
-
-    own: np.ndarray
-    """(M, 2) own-state features after the step (v, omega)."""
-    u: np.ndarray
-    """(M, 2) applied inputs."""
-    q: np.ndarray
-    """(M, 2) positions after the step."""
-    look: np.ndarray
-    """(M, 2) look-ahead references (eq. 17) (ignored without a target)."""
-    target_dist: np.ndarray
-    """(M,) distances to the target after the step."""
-    target_dist_prev: np.ndarray
-    """(M,) distances to the target before the step."""
-    beta_dist: np.ndarray
-    """(M, K) beta-agent distances (eq. 21)."""
 
 
 class RewardWeights(NamedTuple):
@@ -562,9 +557,13 @@ class RewardWeights(NamedTuple):
 @_jit
 def reward_table(pair_i, pair_j, pair_dist, degree, own, u, q, look, target_dist, target_dist_prev, beta_dist,
                  weights, input_weights, collision_radius, with_target, epsilon, sigma_d, sigma_d_beta, r_beta):
-    """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,); the
-    arguments are the fields of :class:`Graph`, :class:`StepOutcome` and :class:`RewardWeights`, in their
-    order: ``reward_table(*graph, *step, *weights)``.
+    """The reward terms (8, M) in :data:`~flockenv.rewards.TERM_NAMES` order and the collisions (M,).
+
+    The proximity graph E(q) after the step: edges ``pair_i``, ``pair_j`` sorted by (i, j), their lengths
+    ``pair_dist`` and the degrees (M,). The step, per robot: own-state features ``own`` (M, 2) after it (v,
+    omega), applied inputs ``u`` (M, 2), positions ``q`` (M, 2) after it, look-ahead references ``look`` (M, 2)
+    (eq. 17; ignored without a target), distances to the target after and before it (M,), beta-agent distances
+    ``beta_dist`` (M, K) (eq. 21). Then the fields of :class:`RewardWeights`: ``reward_table(..., *weights)``.
 
     sigma_eps(z) = (sqrt(1 + eps^2 |z|^2) - 1) / eps (eq. 8), evaluated from the length |z|.
     """

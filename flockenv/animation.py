@@ -57,7 +57,13 @@ class Trajectory:
     def from_npz(cls, path: str | Path, name: str | None = None) -> Trajectory:
         """A ``trajectory_<policy>.npz`` of ``experiments.compare`` (its final state appended)."""
         path = Path(path)
-        with np.load(path) as data:
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as err:  # not numpy's (a text file, a pickle, a truncated file)
+            raise ValueError(f"{path}: not a trajectory file ({err})") from None
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not a trajectory file (a single array, not an .npz of t, states, obstacles)")
+        with data:
             missing = {"t", "states", "obstacles"} - set(data.files)
             if missing:
                 raise ValueError(f"{path}: not a trajectory file, missing {sorted(missing)}")

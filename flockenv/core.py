@@ -15,8 +15,10 @@ gives what a core of one swarm gives from the same seed and actions, bit for bit
 from __future__ import annotations
 
 import difflib
+import itertools
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,7 +29,7 @@ from flockenv.neighbours import SEARCHES, Neighbours, concat_neighbours
 from flockenv.observations import SensorNoise, flat_observations, local_observations, observation_world, sense
 from flockenv.rewards import TERM_NAMES, reward_terms, reward_weights
 from flockenv.scenarios import initial_states
-from flockenv.settings import SwarmSettings, count
+from flockenv.settings import SwarmSettings
 
 BLOCK_ROWS = 4096
 """A step handles the swarms in blocks of about this many robots (rows): the arrays of a block stay in cache."""
@@ -39,6 +41,8 @@ AGENT_INFO_KEYS = ("n_neighbours", "saturated", "saturation_count")
 """Per-agent entries of the info."""
 REWARD_INFO_KEYS = tuple(f"reward_{name}" for name in TERM_NAMES)
 """The reward terms of :class:`~flockenv.rewards.RewardConfig`, one key each (their sum is the reward)."""
+ROW_INFO_KEYS = AGENT_INFO_KEYS + REWARD_INFO_KEYS
+"""The entries of an info that are a robot's own (the others are its swarm's)."""
 INFO_KEYS = SWARM_INFO_KEYS + SUMMARY_INFO_KEYS + AGENT_INFO_KEYS + REWARD_INFO_KEYS
 """Every key of ``infos="full"``, at every step and at reset: numbers only (bool, int or float)."""
 RESET_OPTIONS = ("initial_states",)
@@ -46,6 +50,12 @@ RESET_OPTIONS = ("initial_states",)
 INFO_MODES = ("full", "minimal", "verbose")
 """What the infos hold: "full" (:data:`INFO_KEYS`), "minimal" (the summary at the last step only) or "verbose"
 (full plus the neighbours' names; ``FlockingEnv`` only: a batched env's rows carry numbers)."""
+
+
+_ONE_FLAG = {flag: np.full(1, flag) for flag in (False, True)}
+"""(1,) bool arrays, read-only: a single swarm's episode ends."""
+for _flag in _ONE_FLAG.values():
+    _flag.flags.writeable = False
 
 
 @dataclass
@@ -120,8 +130,10 @@ class SwarmCore:
         self.steps = np.zeros(B, dtype=np.int64)
         self.saturation_count = np.zeros(M, dtype=np.int64)
         self.target_dist = np.zeros(M)
-        self.stats = metrics.RunningSummary(B, N, sc.dt, settings.transient_skip, sc.r_beta)
-        """The online episode statistics of every swarm (Table 1's metrics without a stored trajectory)."""
+        self.stats = metrics.RunningSummary(B, N, sc.dt, settings.transient_skip, sc.r_beta,
+                                            settings.reward.collision_radius)
+        """The online episode statistics of every swarm (Table 1's metrics and the collision counts, at the reward's
+        collision radius, without a stored trajectory)."""
         self.geometries: list[Geometry] | None = None
         """The :class:`Geometry` of each block's current states (None until :meth:`geometry_of_blocks`)."""
         self.observations: np.ndarray | dict[str, np.ndarray] | None = None
@@ -131,6 +143,8 @@ class SwarmCore:
         """The last step's reward terms (T, B N) in ``TERM_NAMES`` order."""
         self.collided = np.zeros(M, dtype=bool)
         self.applied_inputs = np.zeros((M, self.model.input_dim))
+        self._input_shape = (M, self.model.input_dim)
+        self._all_swarms = np.arange(B)
         """The last step's inputs after actuator noise and saturation (B N, m)."""
 
     # ------------------------------------------------------------------ episodes
@@ -167,6 +181,27 @@ class SwarmCore:
             self.observations[rows] = obs
         self.geometries = [geo] if everything and len(self.blocks) == 1 else None
         self._check_finite("reset")
+
+    def checked_inputs(self, actions: Any, row_name: Callable[[int], str]) -> np.ndarray:
+        """The commanded inputs of every robot, ``actions`` (B N, m), as a new float64 array: real numbers and
+        finite, else ``ValueError`` (naming the robot, ``row_name(r)`` of its row r, for NaN or inf). Both
+        adapters' one rule; a finite input outside the box is not an error (:meth:`step` saturates it)."""
+        raw = np.asarray(actions)
+        if raw.dtype.kind not in "fiu":
+            raise ValueError(f"actions must be real numbers, got an array of {raw.dtype}")
+        if raw.shape != self._input_shape:
+            raise ValueError(f"actions must have shape {self._input_shape}, got {raw.shape}")
+        return self.finite_inputs(raw, row_name)
+
+    @staticmethod
+    def finite_inputs(raw: np.ndarray, row_name: Callable[[int], str]) -> np.ndarray:
+        """:meth:`checked_inputs` of a real array of the right shape: a float64 copy if finite, else
+        ``ValueError`` naming the first robot with NaN or inf (``row_name`` of its row)."""
+        u, finite = _kernels.finite_rows(raw)  # a float copy, and whether all are finite
+        if not finite:
+            r = int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])
+            raise ValueError(f"action of {row_name(r)} is not finite: {u[r]}")
+        return u
 
     def step(self, u: np.ndarray) -> np.ndarray:
         """One step of every swarm with the commanded inputs ``u`` (B N, m) (finite floats): actuator noise,
@@ -220,26 +255,21 @@ class SwarmCore:
             what = ("the robots' states", "the rewards", "the observations")[bad - 1]
             raise FloatingPointError(
                 f"{what} became NaN or infinite at the {when} (step {self.steps.max()}): the settings overflow "
-                "(dt, mass, inertia, the noise or the coordinates of obstacles, target and initial states out of "
-                "range?); the env never returns non-finite values")
+                "(dt, mass, inertia, d, u_max, the noise or the coordinates of obstacles, target and initial states "
+                "out of range?); the env never returns non-finite values")
 
     def episode_ends(self) -> tuple[np.ndarray, np.ndarray]:
         """(terminated, truncated) (B,) of the swarms after the last step: a collision with
         ``RewardConfig(terminate_on_collision=True)``, else the time limit."""
+        if self.n_swarms == 1:  # Python scalars and two shared read-only arrays: a microsecond less per step
+            terminated = bool(self.settings.reward.terminate_on_collision and self.collided.any())
+            truncated = not terminated and self.steps.item() >= self.max_steps
+            return _ONE_FLAG[terminated], _ONE_FLAG[truncated]
         limit = self.steps >= self.max_steps
         if not self.settings.reward.terminate_on_collision:
             return np.zeros(self.n_swarms, dtype=bool), limit
-        if self.n_swarms == 1:
-            terminated = np.array([self.collided.any()])
-        else:
-            terminated = np.bincount(self.swarm_of_row, self.collided, minlength=self.n_swarms) > 0
+        terminated = np.bincount(self.swarm_of_row, self.collided, minlength=self.n_swarms) > 0
         return terminated, limit & ~terminated
-
-    def episode_end(self) -> tuple[bool, bool]:
-        """:meth:`episode_ends` of a single swarm (``n_swarms == 1``), as Python bools: the same rule, a few
-        microseconds less per step of a small swarm."""
-        terminated = bool(self.settings.reward.terminate_on_collision and self.collided.any())
-        return terminated, not terminated and self.steps.item() >= self.max_steps
 
     # ------------------------------------------------------------------ metrics
 
@@ -332,6 +362,35 @@ class SwarmCore:
         j_q = np.asarray(self.lattice_irregularity() if j_q is None else j_q)
         return self.stats.summaries(swarms, self.steps[swarms], j_q[swarms])
 
+    def summary_infos(self, j_q: list[float] | None = None) -> list[dict[str, float]]:
+        """The ``summary_*`` entries of the infos (:data:`SUMMARY_INFO_KEYS`), one dict per swarm (J_q of all
+        swarms, ``j_q``, if known)."""
+        j_q = self.lattice_irregularity() if j_q is None else j_q
+        values = self.stats.summary_values(self._all_swarms, self.steps, j_q)
+        return [dict(zip(SUMMARY_INFO_KEYS, row, strict=True)) for row in values]
+
+    def info_rows(self, saturated: np.ndarray, terms: np.ndarray | None) -> list[dict[str, Any]]:
+        """The infos of ``infos="full"`` (:data:`INFO_KEYS`), one dict of Python numbers per robot (B N): its swarm's
+        metrics and summary, then its own entries; ``saturated`` (B N,) the last step's saturation, ``terms`` its
+        reward terms (T, B N) (None: zeros, at a reset)."""
+        N = self.n_agents
+        nbrs = self.neighbours()  # the blocks' graphs joined once for every use
+        j_q = self.lattice_irregularity(nbrs)
+        per_swarm = self.swarm_metrics(j_q, nbrs)
+        for swarm, values in zip(per_swarm, self.stats.summary_values(self._all_swarms, self.steps, j_q), strict=True):
+            swarm.update(zip(SUMMARY_INFO_KEYS, values, strict=True))
+        if terms is None:
+            terms = np.zeros((len(TERM_NAMES), self.n_rows))
+        # per-row entries from Python lists (indexing numpy arrays element by element is slow at large N)
+        columns = [nbrs.degree.tolist(), saturated.tolist(), self.saturation_count.tolist(), *terms.tolist()]
+        rows, each_row = [], zip(*columns, strict=True)
+        for swarm in per_swarm:
+            for row in itertools.islice(each_row, N):  # the swarm's N rows
+                rows.append(info := swarm.copy())
+                for key, value in zip(ROW_INFO_KEYS, row, strict=True):  # one entry per key: the columns above
+                    info[key] = value
+        return rows
+
     # ------------------------------------------------------------------ internals
 
     def _advance(self, block: tuple[slice, slice], x: np.ndarray, u: np.ndarray):
@@ -378,10 +437,9 @@ class SwarmCore:
     def _record_sample(self, swarms: np.ndarray | slice, geo: Geometry) -> None:
         """The new sample of ``swarms`` (the swarms of ``geo``), its d_a and its beta-agent distances (which give
         d_o, eq. 21), into the running episode statistics."""
-        if self.n_swarms == 1:
-            self.stats.add_one(self.steps.item(), float(geo.nbrs.swarm_min[0]), geo.beta_dist)
-        else:
-            self.stats.add_sample(swarms, self.steps[swarms], geo.nbrs.swarm_min, geo.beta_dist)
+        nbrs = geo.nbrs
+        steps = self.steps if len(self.blocks) == 1 and len(nbrs.swarm_min) == self.n_swarms else self.steps[swarms]
+        self.stats.add_sample(swarms, steps, nbrs.swarm_min, geo.beta_dist, (nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist))
 
 
 def _concatenate(parts: list[np.ndarray | dict[str, np.ndarray]]) -> np.ndarray | dict[str, np.ndarray]:
@@ -389,16 +447,3 @@ def _concatenate(parts: list[np.ndarray | dict[str, np.ndarray]]) -> np.ndarray 
     if isinstance(parts[0], dict):
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     return np.concatenate(parts)
-
-
-def _adapter_max_steps(env: Any) -> int:
-    return env._core.max_steps
-
-
-def _set_adapter_max_steps(env: Any, value: int) -> None:
-    env._core.max_steps = count("max_steps", value, minimum=1)
-
-
-ADAPTER_MAX_STEPS = property(_adapter_max_steps, _set_adapter_max_steps,
-                             doc="Truncation step (settable, e.g. for a curriculum; counts from the episode's start).")
-"""The ``max_steps`` property of an adapter that holds its core as ``_core`` (both envs)."""

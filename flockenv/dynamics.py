@@ -13,8 +13,9 @@ Two models are shipped:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -101,15 +102,21 @@ class Unicycle:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
+        out = np.empty(x.shape if x.shape[:-1] == u.shape[:-1] else np.broadcast_shapes(x.shape, u.shape[:-1] + (5,)))
+        for c, value in enumerate(self.next_components(x, u)):  # eq. 30
+            out[..., c] = value
+        return out
+
+    def next_components(self, x: Any, u: Any) -> tuple[Any, Any, Any, Any, Any]:
+        """Eq. 30, forward Euler, written once for numpy arrays and torch tensors alike: the components
+        (qx+, qy+, psi+, v+, omega+), each (...,), of the next state of ``x`` (..., 5) under ``u`` (..., 2), by
+        indexing, arithmetic and the array library's own cos and sin only. :meth:`step` writes them into one
+        numpy array; :func:`policies.learning.distillation.predicted_intrusion` stacks them as tensors."""
+        cos, sin = _cos_sin(x)
         psi, v, omega = x[..., 2], x[..., 3], x[..., 4]
         dt = self.dt
-        out = np.empty(x.shape if x.shape[:-1] == u.shape[:-1] else np.broadcast_shapes(x.shape, u.shape[:-1] + (5,)))
-        out[..., 0] = x[..., 0] + dt * np.cos(psi) * v  # eq. 30
-        out[..., 1] = x[..., 1] + dt * np.sin(psi) * v
-        out[..., 2] = psi + dt * omega
-        out[..., 3] = v + dt * u[..., 0] / self.mass
-        out[..., 4] = omega + dt * u[..., 1] / self.inertia
-        return out
+        return (x[..., 0] + dt * cos(psi) * v, x[..., 1] + dt * sin(psi) * v, psi + dt * omega,
+                v + dt * u[..., 0] / self.mass, omega + dt * u[..., 1] / self.inertia)
 
     def step_rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:meth:`step` of float rows ``x`` (M, 5), ``u`` (M, 2), compiled (the same values, bit for bit):
@@ -246,6 +253,16 @@ def make_dynamics(name: str, dt: float, mass: float = 1.0, inertia: float = 0.25
 def dynamics_name(model: Dynamics) -> str:
     """The :func:`make_dynamics` name of a model ("unicycle", "double_integrator"; else its class name)."""
     return {Unicycle: "unicycle", DoubleIntegrator: "double_integrator"}.get(type(model), type(model).__name__)
+
+
+def _cos_sin(x: Any) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
+    """numpy's cos and sin for a numpy array, torch's for a torch tensor (torch, which flockenv does not need, is
+    imported only when a tensor came, so it is loaded already)."""
+    if isinstance(x, np.ndarray):
+        return np.cos, np.sin
+    import torch
+
+    return torch.cos, torch.sin
 
 
 def _check_positive(**values: float) -> None:

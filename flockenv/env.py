@@ -12,9 +12,9 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from flockenv import _kernels, metrics, settings
+from flockenv import metrics, settings
+from flockenv.adapter import SwarmAdapter
 from flockenv.core import (
-    ADAPTER_MAX_STEPS,
     AGENT_INFO_KEYS,
     INFO_KEYS,
     INFO_MODES,
@@ -25,11 +25,9 @@ from flockenv.core import (
     SwarmCore,
     check_reset_options,
 )
-from flockenv.dynamics import Dynamics
-from flockenv.neighbours import Neighbours
 from flockenv.observations import NEIGHBOUR_FEATURES, OBSTACLE_FEATURES, TARGET_FEATURES
 from flockenv.render import SwarmRenderer
-from flockenv.rewards import TERM_NAMES, RewardConfig
+from flockenv.rewards import RewardConfig
 from flockenv.scenarios import Scenario, check_real
 from flockenv.settings import DTYPES, OBS_MODES
 
@@ -39,7 +37,7 @@ __all__ = ["AGENT_INFO_KEYS", "DTYPES", "FlockingEnv", "INFO_KEYS", "INFO_MODES"
            "SWARM_INFO_KEYS", "TARGET_FEATURES"]
 
 
-class FlockingEnv(ParallelEnv, EzPickle):
+class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
     """Swarm of nonholonomic robots flocking among obstacles towards a target.
 
     ## Description
@@ -175,13 +173,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
             **options)
         self._check_modes(render_mode, render_speed, infos, record_trajectory)
         s = self.settings
-        self.scenario: Scenario = s.scenario
-        self.model: Dynamics = s.model
-        self.dt, self.reward_config = s.scenario.dt, s.reward
-        self.obs_mode, self.dtype, self.transient_skip = s.obs_mode, s.dtype, s.transient_skip
-        self.max_neighbours, self.max_obstacles = s.max_neighbours, s.max_obstacles
-        self.position_noise, self.state_noise, self.actuator_noise = s.position_noise, s.state_noise, s.actuator_noise
-        self.n_obstacles = len(s.scenario.obstacles)
         self.info_mode = infos
         self.record_trajectory = bool(record_trajectory)
         self.render_mode = render_mode
@@ -285,7 +276,8 @@ class FlockingEnv(ParallelEnv, EzPickle):
             self._states_log.append(core.x)  # never written in place: each step makes a new array
             self._actions_log.append(core.applied_inputs)
             self._times_log.append(self._t)
-        terminated, truncated = core.episode_end()
+        ended = core.episode_ends()
+        terminated, truncated = bool(ended[0][0]), bool(ended[1][0])
         observations = self._observation_dicts()
         infos = self._infos(saturated, core.reward_terms, last=terminated or truncated)
         agents = self.agents
@@ -318,8 +310,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
 
     # ------------------------------------------------------------------ records
 
-    max_steps = ADAPTER_MAX_STEPS
-
     @property
     def states(self) -> np.ndarray:
         """Current states (N, n) (a copy)."""
@@ -349,8 +339,7 @@ class FlockingEnv(ParallelEnv, EzPickle):
         """Table 1's metrics of the episode so far, kept online (:class:`flockenv.metrics.RunningSummary`:
         the values :func:`flockenv.metrics.episode_summary` gives for :meth:`trajectory`, with or without the log)."""
         self._check_reset("episode_summary")
-        values = self._core.stats.summary_one(self._core.steps.item(), self._j_q())
-        return metrics.EpisodeSummary(*values, transient_skip=self.transient_skip)
+        return self._core.summaries(np.zeros(1, dtype=np.int64))[0]
 
     def observation_columns(self) -> Any:
         """This step's observations as columns, row r for ``env.agents[r]``: an (N, D) array (``obs_mode="flat"``)
@@ -375,11 +364,6 @@ class FlockingEnv(ParallelEnv, EzPickle):
         numeric (complex, None, strings), of the wrong shape or not finite. ``step`` checks every action so."""
         self._check_agent(agent)
         return _checked_action(agent, action, self.model.input_dim)
-
-    def _j_q(self, nbrs: Neighbours | None = None) -> float:
-        """J_q (eq. 31) of the current states (``nbrs``: their graph, if known)."""
-        nbrs = self._core.neighbours() if nbrs is None else nbrs
-        return metrics.irregularity_of_distances(nbrs.pair_dist, self.scenario.d)
 
     def _check_reset(self, name: str) -> None:
         if not self._started:
@@ -407,14 +391,13 @@ class FlockingEnv(ParallelEnv, EzPickle):
                 values = np.asarray(list(actions.values()))
             except (TypeError, ValueError):
                 values = None
-            finite = False
-            if values is not None and values.dtype.kind in "fiu" and values.shape == (n, m):
-                values, finite = _kernels.finite_rows(values)  # a float copy, and whether all are finite
-            if finite:
-                if list(actions) == self.possible_agents:
+            if values is not None and values.dtype.kind in "fiu" and values.shape == (n, m):  # real, (N, m)
+                names = list(actions)
+                values = self._core.finite_inputs(values, names.__getitem__)  # the core's rule, naming the agent
+                if names == self.possible_agents:
                     return values
                 u = np.empty((n, m))
-                u[[self.agent_index[a] for a in actions]] = values
+                u[[self.agent_index[a] for a in names]] = values
                 return u
         unknown = [a for a in actions if a not in self.agent_index]
         if unknown:
@@ -430,42 +413,25 @@ class FlockingEnv(ParallelEnv, EzPickle):
     def _observation_dicts(self) -> dict[str, Any]:
         """The core's observations, one entry per agent (local: a dict of that agent's rows)."""
         obs = self._core.observations
-        if self.obs_mode == "flat":
+        if isinstance(obs, np.ndarray):  # flat
             return dict(zip(self.agents, obs, strict=True))
         keys = list(obs)
         rows = zip(*(list(v) for v in obs.values()), strict=True)
         return {a: dict(zip(keys, row, strict=True)) for a, row in zip(self.agents, rows, strict=True)}
 
-    def _swarm_infos(self, nbrs: Neighbours | None = None) -> dict[str, Any]:
-        """The swarm metrics of the current states (every agent's info holds them); ``nbrs`` their graph."""
-        nbrs = self._core.neighbours() if nbrs is None else nbrs
-        return self._core.swarm_metrics([self._j_q(nbrs)], nbrs)[0]
-
-    def _summary_infos(self, j_q: float) -> dict[str, float]:
-        """The ``summary_*`` entries: the episode so far (:data:`SUMMARY_INFO_KEYS`)."""
-        return dict(zip(SUMMARY_INFO_KEYS, self._core.stats.summary_one(self._core.steps.item(), j_q), strict=True))
+    def _swarm_infos(self) -> dict[str, Any]:
+        """The swarm metrics of the current states (every agent's info holds them)."""
+        return self._core.swarm_metrics()[0]
 
     def _infos(self, saturated: np.ndarray, terms: np.ndarray | None, last: bool = False) -> dict[str, dict]:
         if self.info_mode == "minimal":
             if not last:
                 return {agent: {} for agent in self.agents}
-            summary = self._summary_infos(self._j_q())
+            summary = self._core.summary_infos()[0]
             return {agent: dict(summary) for agent in self.agents}
-        nbrs = self._core.neighbours()
-        swarm = self._swarm_infos(nbrs)
-        swarm.update(zip(SUMMARY_INFO_KEYS, self._core.stats.summary_one(self._core.steps.item(), swarm["J_q"]),
-                         strict=True))
-        n = self.scenario.n_agents
-        if terms is None:
-            terms = np.zeros((len(TERM_NAMES), n))
-        # per-agent entries from Python lists (indexing numpy arrays element by element is slow at large N)
-        columns = [nbrs.degree.tolist(), saturated.tolist(), self._core.saturation_count.tolist(), *terms.tolist()]
-        infos = {}
-        for agent, row in zip(self.agents, zip(*columns, strict=True), strict=True):
-            infos[agent] = info = swarm.copy()
-            for key, value in zip(_ROW_INFO_KEYS, row, strict=True):  # one entry per key: the columns above
-                info[key] = value
+        infos = dict(zip(self.agents, self._core.info_rows(saturated, terms), strict=True))
         if self.info_mode == "verbose":
+            nbrs = self._core.neighbours()
             names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
             ends = list(itertools.accumulate(nbrs.degree.tolist()))
             for agent, a, b in zip(self.agents, [0, *ends[:-1]], ends, strict=True):

@@ -160,7 +160,8 @@ def obstacle_clearance_time(t: np.ndarray, states: np.ndarray, obstacles: np.nda
 
 
 SAFETY_RADIUS = 1.0
-"""Centre distance [m] below which two robots count as colliding (:func:`collision_counts`)."""
+"""Centre distance [m] below which two robots count as colliding (:func:`collision_counts`); the default of
+``RewardConfig.collision_radius``, with which the env counts them online."""
 
 
 def collision_counts(t: np.ndarray, states: np.ndarray, obstacles: np.ndarray, safety_radius: float = SAFETY_RADIUS,
@@ -219,19 +220,27 @@ class EpisodeSummary:
     """J_q (eq. 31) at the last sample."""
     transient_skip: float
     """seconds of initial transient left out of ``min_d_a``."""
+    collisions: int = 0
+    """samples with two robot centres closer than the safety radius (:func:`collision_counts`' rule)."""
+    obstacle_entries: int = 0
+    """samples with a robot centre inside an obstacle (a negative beta-agent distance, eq. 21)."""
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
 
 
-SUMMARY_FIELDS = tuple(f.name for f in fields(EpisodeSummary) if f.name != "transient_skip")
+SAFETY_FIELDS = ("collisions", "obstacle_entries")
+"""The counts of an :class:`EpisodeSummary` (:func:`collision_counts`' rule, kept online by the env)."""
+SUMMARY_FIELDS = tuple(f.name for f in fields(EpisodeSummary) if f.name not in ("transient_skip", *SAFETY_FIELDS))
 """The metrics of an :class:`EpisodeSummary` (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final): the one list
 the env's ``summary_*`` infos, the training logs and the tables take their keys from."""
 
 
 def episode_summary(t: np.ndarray, states: np.ndarray, actions: np.ndarray, *, d: float, r_c: float,
-                    obstacles: np.ndarray, r_beta: float, transient_skip: float = 5.0) -> EpisodeSummary:
-    """Summarise a trajectory: states (T, N, n) at times t (T,), actions (T', N, m)."""
+                    obstacles: np.ndarray, r_beta: float, transient_skip: float = 5.0,
+                    safety_radius: float = SAFETY_RADIUS) -> EpisodeSummary:
+    """Summarise a trajectory: states (T, N, n) at times t (T,), actions (T', N, m); the collision counts at
+    ``safety_radius`` (:func:`collision_counts`)."""
     t = np.asarray(t, dtype=float)
     states = np.asarray(states, dtype=float)
     if states.ndim != 3 or len(t) != len(states):
@@ -247,6 +256,7 @@ def episode_summary(t: np.ndarray, states: np.ndarray, actions: np.ndarray, *, d
         rms_input=rms_input(actions),
         J_q_final=lattice_irregularity(states[-1], d, r_c),
         transient_skip=float(transient_skip),
+        **collision_counts(t, states, obstacles, safety_radius, transient_skip),
     )
 
 
@@ -254,15 +264,19 @@ class RunningSummary:
     """The :class:`EpisodeSummary` of B episodes (one per swarm of N robots) kept sample by sample.
 
     Needs no stored trajectory: d_a and d_o of each new sample (:meth:`add_sample`) update the running
-    min_d_a (samples at t >= ``transient_skip`` only, t_0 = 0), min_d_o and the first and last step with an
-    obstacle within r_beta (t_o); each step's applied inputs (:meth:`add_inputs`) update the sums of |u|^2
-    behind the RMS input. The values of :func:`episode_summary` of the whole trajectory (the RMS input to
-    rounding: it sums step by step, ``np.mean`` pairwise).
+    min_d_a (samples at t >= ``transient_skip`` only, t_0 = 0), min_d_o, the first and last step with an
+    obstacle within r_beta (t_o) and the collision counts (:func:`collision_counts`' rule at
+    ``safety_radius``); each step's applied inputs (:meth:`add_inputs`) update the sums of |u|^2 behind
+    the RMS input. The values of :func:`episode_summary` and :func:`collision_counts` of the whole
+    trajectory (the RMS input to rounding: it sums step by step, ``np.mean`` pairwise). A single swarm
+    (B = 1) takes a scalar path through :meth:`add_sample` and :meth:`summary_values`, with the same values.
     """
 
-    def __init__(self, n_swarms: int, n_agents: int, dt: float, transient_skip: float, r_beta: float) -> None:
+    def __init__(self, n_swarms: int, n_agents: int, dt: float, transient_skip: float, r_beta: float,
+                 safety_radius: float = SAFETY_RADIUS) -> None:
         self.n_swarms, self.n_agents = int(n_swarms), int(n_agents)
         self.dt, self.transient_skip, self.r_beta = float(dt), float(transient_skip), float(r_beta)
+        self.safety_radius = float(safety_radius)
         B = self.n_swarms
         self.d_a = np.full(B, np.inf)
         """d_a of each swarm's last sample."""
@@ -273,6 +287,10 @@ class RunningSummary:
         self.first_near = np.full(B, -1, dtype=np.int64)
         self.last_near = np.full(B, -1, dtype=np.int64)
         self.u_sq_sum = np.zeros(B * self.n_agents)
+        self.collisions = np.zeros(B, dtype=np.int64)
+        self.obstacle_entries = np.zeros(B, dtype=np.int64)
+        self.close_at_start: list[dict[tuple[int, int], float]] = [{} for _ in range(B)]
+        """Each swarm's pairs (i, j) closer than the safety radius at its first sample, and their distance."""
 
     def reset(self, swarms: np.ndarray | slice = slice(None)) -> None:
         """Start new episodes for ``swarms`` (their first sample follows with :meth:`add_sample`)."""
@@ -282,11 +300,37 @@ class RunningSummary:
             arr[swarms] = np.inf
         self.first_near[swarms] = -1
         self.last_near[swarms] = -1
+        self.collisions[swarms] = 0
+        self.obstacle_entries[swarms] = 0
+        for b in swarms.tolist():
+            self.close_at_start[b] = {}
 
-    def add_sample(self, swarms: np.ndarray | slice, steps: np.ndarray, d_a: np.ndarray,
-                   beta_dist: np.ndarray) -> None:
-        """The sample at step ``steps`` of ``swarms``: their d_a (one each) and the beta-agent distances
-        ``beta_dist`` (rows of the swarms' robots, one column per obstacle), which give d_o (eq. 21)."""
+    def add_sample(self, swarms: np.ndarray | slice, steps: np.ndarray, d_a: np.ndarray, beta_dist: np.ndarray,
+                   pairs: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """The sample at step ``steps`` of ``swarms``: their d_a (one each), the beta-agent distances
+        ``beta_dist`` (rows of the swarms' robots, one column per obstacle), which give d_o (eq. 21), and the
+        edges ``pairs`` = (i, j, |q_ij|) of their proximity graph (rows counted from the first swarm's first)."""
+        if self.n_swarms == 1:  # the same updates with Python scalars, a few microseconds less per step
+            step, d_a_now = int(steps[0]), float(d_a[0])
+            d_o = _kernels.smallest(beta_dist)  # inf without an obstacle
+            if d_o < 0.0:  # a centre inside an obstacle (eq. 21)
+                self.obstacle_entries[0] += 1
+            if d_o > self.r_beta:
+                d_o = math.inf
+            self.d_a[0] = d_a_now
+            self.d_o[0] = d_o
+            after = step * self.dt >= self.transient_skip
+            if after and d_a_now < self.min_d_a[0]:
+                self.min_d_a[0] = d_a_now
+            if d_o < self.min_d_o[0]:
+                self.min_d_o[0] = d_o
+            if d_o < math.inf:
+                if self.first_near[0] < 0:
+                    self.first_near[0] = step
+                self.last_near[0] = step
+            if d_a_now < self.safety_radius:
+                self.collisions[0] += self._collided(0, step, after, pairs, 0)
+            return
         nb = len(d_a)
         if beta_dist.shape[1]:
             bd = beta_dist.reshape(nb, -1)
@@ -302,32 +346,53 @@ class RunningSummary:
         first = self.first_near[swarms]
         self.first_near[swarms] = np.where(near & (first < 0), steps, first)
         self.last_near[swarms] = np.where(near, steps, self.last_near[swarms])
+        self.obstacle_entries[swarms] += d_o < 0  # a centre inside an obstacle: |q_io| < 0 (eq. 21)
+        close = d_a < self.safety_radius
+        if close.any():
+            self.collisions[swarms] += close & after  # after the transient: a collision
+            pairwise = close > after  # in the transient: pair by pair (a first sample records its close pairs)
+            if pairwise.any():
+                index = np.arange(self.n_swarms)[swarms]
+                for k in np.flatnonzero(pairwise).tolist():
+                    b = int(index[k])
+                    self.collisions[b] += self._collided(b, int(steps[k]), bool(after[k]), pairs, k * self.n_agents)
 
-    def add_one(self, step: int, d_a: float, beta_dist: np.ndarray) -> None:
-        """:meth:`add_sample` for a single swarm (``n_swarms == 1``): the same d_o (eq. 21: the nearest
-        beta-agent, if within r_beta) and the same updates with Python scalars, a few microseconds less per
-        step of a small swarm."""
-        d_o = _kernels.smallest(beta_dist)  # inf without an obstacle
-        if d_o > self.r_beta:
-            d_o = math.inf
-        self.d_a[0] = d_a
-        self.d_o[0] = d_o
-        if step * self.dt >= self.transient_skip and d_a < self.min_d_a[0]:
-            self.min_d_a[0] = d_a
-        if d_o < self.min_d_o[0]:
-            self.min_d_o[0] = d_o
-        if d_o < math.inf:
-            if self.first_near[0] < 0:
-                self.first_near[0] = step
-            self.last_near[0] = step
+    def _collided(self, b: int, step: int, after: bool, pairs: tuple, first_row: int) -> bool:
+        """Whether swarm ``b``'s sample (its d_a below the safety radius) counts as a collision: after the
+        transient, yes; before, only if a pair is closer than it started (:func:`collision_counts`). The first
+        sample in the transient records the pairs closer than the radius and their distances."""
+        if after:  # (no later sample is in the transient either: the start's pairs are never needed)
+            return True
+        pair_i, pair_j, pair_dist = pairs
+        N, radius = self.n_agents, self.safety_radius
+        rows = slice(*np.searchsorted(pair_i, (first_row, first_row + N)))  # the edges of this swarm (sorted by i)
+        close = np.flatnonzero(pair_dist[rows] < radius)
+        i = (pair_i[rows][close] - first_row).tolist()
+        j = (pair_j[rows][close] - first_row).tolist()
+        dist = pair_dist[rows][close].tolist()
+        if step == 0:
+            self.close_at_start[b] = dict(zip(zip(i, j, strict=True), dist, strict=True))
+        if after:
+            return True
+        start = self.close_at_start[b]
+        return any(d < start.get(edge, math.inf) for edge, d in zip(zip(i, j, strict=True), dist, strict=True))
 
-    def summary_one(self, step: int, j_q: float) -> tuple[float, float, float, float, float, float]:
-        """For a single swarm after ``step`` steps: (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final),
-        the values of :meth:`summaries` as floats."""
-        rms = float(np.add.reduce(np.sqrt(self.u_sq_sum / step))) if step > 0 else 0.0
-        first = int(self.first_near[0])
-        t_o = int(self.last_near[0]) * self.dt - first * self.dt if first >= 0 else 0.0
-        return float(self.d_a[0]), float(self.min_d_a[0]), float(self.min_d_o[0]), t_o, rms, float(j_q)
+    def summary_values(self, swarms: np.ndarray, steps: np.ndarray, j_q: np.ndarray) -> list[tuple]:
+        """For ``swarms`` after ``steps`` steps each with their current J_q (eq. 31): the values of
+        :data:`SUMMARY_FIELDS` (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final) of each, as floats."""
+        if self.n_swarms == 1:
+            step = int(steps[0])
+            rms = float(np.add.reduce(np.sqrt(self.u_sq_sum / step))) if step > 0 else 0.0
+            first = int(self.first_near[0])
+            t_o = int(self.last_near[0]) * self.dt - first * self.dt if first >= 0 else 0.0
+            return [(float(self.d_a[0]), float(self.min_d_a[0]), float(self.min_d_o[0]), t_o, rms, float(j_q[0]))]
+        N = self.n_agents
+        per_row = np.sqrt(self.u_sq_sum.reshape(self.n_swarms, N)[swarms] / np.maximum(steps, 1)[:, None])
+        rms = np.where(steps > 0, per_row.sum(axis=1), 0.0)
+        near = self.first_near[swarms] >= 0
+        t_o = np.where(near, self.last_near[swarms] * self.dt - self.first_near[swarms] * self.dt, 0.0)
+        return [(float(self.d_a[b]), float(self.min_d_a[b]), float(self.min_d_o[b]), float(t_o[k]), float(rms[k]),
+                 float(j_q[k])) for k, b in enumerate(np.asarray(swarms).tolist())]
 
     def add_inputs(self, u: np.ndarray) -> None:
         """One step's applied inputs (B * N, m) of every swarm."""
@@ -335,12 +400,7 @@ class RunningSummary:
 
     def summaries(self, swarms: np.ndarray, steps: np.ndarray, j_q: np.ndarray) -> list[EpisodeSummary]:
         """The summaries of ``swarms`` after ``steps`` steps each, with their current J_q (eq. 31)."""
-        N = self.n_agents
-        per_row = np.sqrt(self.u_sq_sum.reshape(self.n_swarms, N)[swarms] / np.maximum(steps, 1)[:, None])
-        rms = np.where(steps > 0, per_row.sum(axis=1), 0.0)
-        near = self.first_near[swarms] >= 0
-        t_o = np.where(near, self.last_near[swarms] * self.dt - self.first_near[swarms] * self.dt, 0.0)
-        return [EpisodeSummary(d_a_final=float(self.d_a[b]), min_d_a=float(self.min_d_a[b]),
-                               min_d_o=float(self.min_d_o[b]), t_o=float(t_o[k]), rms_input=float(rms[k]),
-                               J_q_final=float(j_q[k]), transient_skip=self.transient_skip)
-                for k, b in enumerate(np.asarray(swarms).tolist())]
+        values = self.summary_values(swarms, steps, j_q)
+        return [EpisodeSummary(*row, transient_skip=self.transient_skip, collisions=int(self.collisions[b]),
+                               obstacle_entries=int(self.obstacle_entries[b]))
+                for row, b in zip(values, np.asarray(swarms).tolist(), strict=True)]

@@ -62,8 +62,8 @@ class Neighbours:
 def dense_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
     """:class:`Neighbours` of swarms ``q`` (B, N, 2), every pair of a swarm compared (compiled, O(B N^2)).
 
-    Same edges, distances and neighbour order as the kd-tree functions of :mod:`flockenv.geometry`
-    (a distance is ``sqrt(dx^2 + dy^2)``, bit for bit what ``np.linalg.norm`` gives).
+    Same edges, distances and neighbour order as :func:`kdtree_neighbours` (a distance is ``sqrt(dx^2 + dy^2)``,
+    bit for bit what ``np.linalg.norm`` gives).
     """
     q = np.asarray(q, dtype=float)
     B, N, _ = q.shape
@@ -88,7 +88,7 @@ def grid_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
 def kdtree_neighbours(q: np.ndarray, r_c: float, k: int) -> Neighbours:
     """:class:`Neighbours` of swarms ``q`` (B, N, 2) from a kd-tree per swarm: O(N log N) each.
 
-    The edges are :func:`neighbour_pairs`' (what ``FlockingEnv`` uses); the K nearest
+    The edges are :func:`neighbour_pairs`' (what :mod:`flockenv.metrics` uses); the K nearest
     neighbours are taken from those edges (:func:`nearest_from_pairs`), which saves a second tree and its
     k-NN query and gives the same lists.
     """
@@ -179,8 +179,6 @@ def neighbour_pairs(q: np.ndarray, r_c: float, return_distance: bool = False):
     if not keep.all():
         i, j, dist = i[keep], j[keep], dist[keep]
     return (i, j, dist) if return_distance else (i, j)
-
-
 
 
 def choose_neighbour_search(n_agents: int, choice: str = "auto") -> str:

@@ -17,38 +17,41 @@ from typing import NamedTuple
 import numpy as np
 
 from flockenv import _kernels
+from flockenv._kernels import NEIGHBOUR_FEATURES, OBSTACLE_FEATURES, OWN_FEATURES, TARGET_FEATURES
 from flockenv.dynamics import Dynamics
 from flockenv.scenarios import Scenario
 
-NEIGHBOUR_FEATURES = 6
-"""Per neighbour in the flat observation: relative position (2), relative velocity (2), (|q_ij| - d)/d, mask."""
-OBSTACLE_FEATURES = 4
-"""Per beta-agent in the flat observation: relative position (2), (|q_io| - d_beta)/d_beta, mask."""
-TARGET_FEATURES = 4
-"""Target part of the flat observation: look-ahead vector (eq. 17) (2), distance / 100 [m], mask."""
 _NO_TARGET = np.zeros(2)  # what the kernels get for "no target" (they ignore it)
 
 
 @dataclass(frozen=True)
 class FlatLayout:
     """Where each part of the flat observation (:func:`flat_observations`, ``obs_mode="flat"``) lies: the own
-    body features (2), K neighbours of :data:`NEIGHBOUR_FEATURES`, K_o beta-agents of :data:`OBSTACLE_FEATURES`
-    and the target's :data:`TARGET_FEATURES`, in that order. Within a neighbour's row: relative position
-    (``NB_POSITION``), relative velocity (``NB_VELOCITY``), spacing ``NB_SPACING``, mask ``NB_MASK``; all in
-    the robot's body frame. Works on numpy arrays and torch tensors alike (slices and reshapes)."""
+    body features (:data:`OWN_FEATURES`), K neighbours of :data:`NEIGHBOUR_FEATURES`, K_o beta-agents of
+    :data:`OBSTACLE_FEATURES` and the target's :data:`TARGET_FEATURES`, in that order. Within a neighbour's row:
+    relative position (``NB_POSITION``), relative velocity (``NB_VELOCITY``), spacing ``NB_SPACING``, mask
+    ``NB_MASK``; within a beta-agent's (``OB_*``) and the target's (``TG_*``): relative position, scaled
+    distance, mask; all in the robot's body frame. Its numbers are the layout constants of :mod:`flockenv._kernels`,
+    which the compiled kernel writes by. Works on numpy arrays and torch tensors alike (slices and reshapes)."""
 
     max_neighbours: int
     max_obstacles: int
 
-    OWN = slice(0, 2)
-    NB_POSITION = slice(0, 2)
-    NB_VELOCITY = slice(2, 4)
-    NB_SPACING = 4
-    NB_MASK = 5
+    OWN = slice(0, OWN_FEATURES)
+    NB_POSITION = slice(_kernels.NB_POSITION, _kernels.NB_POSITION + 2)
+    NB_VELOCITY = slice(_kernels.NB_VELOCITY, _kernels.NB_VELOCITY + 2)
+    NB_SPACING = _kernels.NB_SPACING
+    NB_MASK = _kernels.NB_MASK
+    OB_POSITION = slice(_kernels.OB_POSITION, _kernels.OB_POSITION + 2)
+    OB_SPACING = _kernels.OB_SPACING
+    OB_MASK = _kernels.OB_MASK
+    TG_POSITION = slice(_kernels.TG_POSITION, _kernels.TG_POSITION + 2)
+    TG_DISTANCE = _kernels.TG_DISTANCE
+    TG_MASK = _kernels.TG_MASK
 
     @property
     def neighbours(self) -> slice:
-        return slice(2, 2 + NEIGHBOUR_FEATURES * self.max_neighbours)
+        return slice(self.OWN.stop, self.OWN.stop + NEIGHBOUR_FEATURES * self.max_neighbours)
 
     @property
     def obstacles(self) -> slice:

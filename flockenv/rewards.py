@@ -13,6 +13,7 @@ import numpy as np
 
 from flockenv import _kernels
 from flockenv.geometry import sigma_map_scalar
+from flockenv.metrics import SAFETY_RADIUS
 from flockenv.validation import boolean, real
 
 if TYPE_CHECKING:
@@ -41,16 +42,19 @@ class RewardConfig:
     """-w * u^T diag(0.2, 0.1) u: input penalty, first term of eq. 15 (R of Sec. 4.1)."""
     collision: float = 10.0
     """-w per other robot or obstacle boundary closer than ``collision_radius``."""
-    collision_radius: float = 1.0
-    """Centre distance [m] (to robots) or centre-to-boundary distance (to obstacles) counted as a collision."""
+    collision_radius: float = SAFETY_RADIUS
+    """Centre distance [m] (to robots) or centre-to-boundary distance (to obstacles) counted as a collision: the
+    env's one safety radius, which the penalty, the termination and the episode summary's ``collisions`` (robot
+    pairs; :class:`flockenv.metrics.RunningSummary`) use. (``obstacle_entries`` counts centres inside an obstacle.)"""
     terminate_on_collision: bool = False
     """End the episode (termination, not truncation) at the first collision."""
 
     def __post_init__(self) -> None:
         for name in ("lattice", "isolation", "goal", "progress", "alignment", "obstacle", "effort",
                      "collision", "collision_radius"):
-            real(f"reward weight {name}", getattr(self, name), nonnegative=True)
-        boolean("terminate_on_collision", self.terminate_on_collision)
+            object.__setattr__(self, name, real(f"reward weight {name}", getattr(self, name), nonnegative=True))
+        object.__setattr__(self, "terminate_on_collision",
+                           boolean("terminate_on_collision", self.terminate_on_collision))
 
 
 INPUT_WEIGHTS = np.array([0.2, 0.1])
@@ -71,9 +75,9 @@ def reward_terms(model: Dynamics, x: np.ndarray, u: np.ndarray, nbrs: Neighbours
     before the step, ``beta_dist`` (M, K) the beta-agent distances (eq. 21), ``weights`` the constants of
     :func:`reward_weights`.
     """
-    return _kernels.reward_table(nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist, nbrs.degree,  # Graph
+    return _kernels.reward_table(nbrs.pair_i, nbrs.pair_j, nbrs.pair_dist, nbrs.degree,  # the graph E(q)
                                  model.body_features(x), u, q, look if look is not None else q, target_dist,
-                                 target_dist_prev, beta_dist,  # StepOutcome
+                                 target_dist_prev, beta_dist,  # the step, per robot
                                  *weights)
 
 

@@ -21,6 +21,8 @@ import numpy as np
 
 from flockenv.validation import check_real
 
+MAX_EPSILON = 1e100
+"""The largest sigma-map parameter eps (eq. 8): sigma_eps(z) = (sqrt(1 + eps^2 z^2) - 1) / eps overflows beyond."""
 PAPER_OBSTACLES = ((35.0, 35.0, 6.0), (60.0, 35.0, 3.0), (30.0, 60.0, 2.0),
                    (55.0, 55.0, 1.0), (75.0, 45.0, 2.0), (15.0, 45.0, 1.0))
 """Obstacle centres and radii (x, y, r) [m] of Sec. 4.2."""
@@ -74,16 +76,21 @@ class Scenario:
     def __post_init__(self) -> None:
         if isinstance(self.n_agents, bool) or not isinstance(self.n_agents, numbers.Integral) or self.n_agents < 1:
             raise ValueError(f"n_agents must be a positive integer, got {self.n_agents!r}")
+        object.__setattr__(self, "n_agents", int(self.n_agents))  # numpy's ints too (frozen: set once, here)
         for name in ("duration", "d", "r_c", "r_beta", "d_l", "epsilon", "dt", "mass", "inertia"):
             value = check_real(name, getattr(self, name))
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be positive and finite, got {value}")
-        if not (np.isfinite(check_real("d_beta", self.d_beta)) and self.d_beta >= 0):
-            raise ValueError(f"d_beta must be finite and >= 0, got {self.d_beta}")
-        if not np.isfinite(check_real("init_speed", self.init_speed)) or self.init_speed < 0:
-            raise ValueError(f"init_speed must be finite and >= 0, got {self.init_speed}")
-        if not np.isfinite(check_real("min_separation", self.min_separation)) or self.min_separation < 0:
-            raise ValueError(f"min_separation must be finite and >= 0, got {self.min_separation}")
+        for name in ("d_beta", "init_speed", "min_separation"):
+            value = check_real(name, getattr(self, name))
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        for name in ("duration", "d", "r_c", "r_beta", "d_l", "epsilon", "dt", "mass", "inertia", "d_beta",
+                     "init_speed", "min_separation"):  # floats (an int such as 10**30 is no numpy number)
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if self.epsilon > MAX_EPSILON:
+            raise ValueError(f"epsilon must be at most {MAX_EPSILON:g} (the sigma-map of eq. 8 overflows beyond), "
+                             f"got {self.epsilon}")
         if self.d >= self.r_c:
             raise ValueError(f"desired distance d={self.d} must be smaller than r_c={self.r_c}")
         u_max = _pair("u_max", self.u_max)
@@ -92,6 +99,9 @@ class Scenario:
         low, high = _pair("init_low", self.init_low), _pair("init_high", self.init_high)
         if not np.all(low <= high):
             raise ValueError(f"init_low {self.init_low} must not exceed init_high {self.init_high}")
+        if self.n_agents > 1 and self.min_separation > float(np.hypot(*(high - low))):
+            raise ValueError(f"min_separation={self.min_separation} m is more than the diagonal of the box of random "
+                             f"starts {self.init_low}-{self.init_high}: no two of {self.n_agents} robots fit")
         if self.obstacles is None:
             object.__setattr__(self, "obstacles", ())  # None: no obstacles (frozen: set once, here)
         obstacles = _obstacle_rows(self.obstacles)
@@ -143,6 +153,8 @@ def _pair(name: str, value: object) -> np.ndarray:
 
 def _obstacle_rows(obstacles: object) -> np.ndarray:
     """Obstacles as a finite (K, 3) float array of rows (x, y, r); ``ValueError`` for any other shape."""
+    if isinstance(obstacles, (str, bytes, dict)):
+        raise ValueError(f"obstacles must be (K, 3) rows (x, y, r), got {obstacles!r}")
     if obstacles is None or (hasattr(obstacles, "__len__") and len(obstacles) == 0):
         return np.zeros((0, 3))
     try:
@@ -178,7 +190,7 @@ def make_scenario(scenario: str | Scenario, **overrides: object) -> Scenario:
     """A scenario by name (``free_flocking``, ``obstacles``) or a given one, with overrides."""
     if isinstance(scenario, Scenario):
         return scenario.with_options(**overrides)
-    if scenario not in SCENARIOS:
+    if not isinstance(scenario, str) or scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIOS)}")
     return SCENARIOS[scenario](**overrides)
 
@@ -260,7 +272,11 @@ def initial_states(scenario: Scenario, spec: str | np.ndarray, rng: np.random.Ge
         if spec == "random":
             return random_initial_states(scenario, rng, state_dim)
         raise ValueError(f"initial_states must be 'paper', 'random' or an array, got {spec!r}")
-    states = np.array(spec, dtype=float)
+    try:
+        states = np.array(spec, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"initial_states must be 'paper', 'random' or an ({scenario.n_agents}, {state_dim}) array "
+                         f"of real numbers, got {spec!r}") from None
     if states.shape != (scenario.n_agents, state_dim):
         raise ValueError(f"initial_states must have shape ({scenario.n_agents}, {state_dim}), got {states.shape}")
     if not np.all(np.isfinite(states)):

@@ -9,6 +9,7 @@ spaces (:func:`observation_space`, :func:`action_space`, :func:`state_space`) co
 from __future__ import annotations
 
 import functools
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,6 +84,9 @@ def make_settings(scenario: str | Scenario = "obstacles", n_agents: int | None =
     if obs_mode not in OBS_MODES:
         raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
     model = make_dynamics(dynamics, sc.dt, sc.mass, sc.inertia, sc.u_max)
+    if np.any(np.abs(np.asarray(sc.u_max, dtype=float)) > np.finfo(np.float32).max):
+        raise ValueError(f"u_max must fit the float32 action space (at most {np.finfo(np.float32).max:.3g}), "
+                         f"got {sc.u_max}")
     if reward is not None and not isinstance(reward, RewardConfig):
         raise ValueError(f"reward must be a RewardConfig, got {type(reward).__name__}")
     skip = check_real("transient_skip", transient_skip)
@@ -93,13 +97,15 @@ def make_settings(scenario: str | Scenario = "obstacles", n_agents: int | None =
         if not np.isfinite(check_real(name, value)) or value < 0:
             raise ValueError(f"{name} must be a finite standard deviation >= 0, got {value}")
     k, ko = _observation_slots(sc, obs_mode, max_neighbours, max_obstacles)
-    return SwarmSettings(
+    settings = SwarmSettings(
         scenario=sc, model=model, reward=reward if reward is not None else RewardConfig(),
         max_steps=sc.max_steps if max_steps is None else count(steps_name, max_steps, minimum=1),
         obs_mode=obs_mode, max_neighbours=k, max_obstacles=ko, transient_skip=skip,
         position_noise=float(position_noise), state_noise=float(state_noise), actuator_noise=float(actuator_noise),
         initial_spec=_checked_initial_spec(sc, model, initial_states), dtype=float_dtype(dtype),
         neighbour_search=choose_neighbour_search(sc.n_agents, neighbour_search))
+    check_memory(settings)  # one swarm; BatchedFlockingEnv checks its B
+    return settings
 
 
 def _checked_initial_spec(sc: Scenario, model: Dynamics, initial_states: str | np.ndarray) -> str | np.ndarray:
@@ -114,6 +120,45 @@ def _checked_initial_spec(sc: Scenario, model: Dynamics, initial_states: str | n
         return initial_states
     checked = scenarios.initial_states(sc, initial_states, np.random.default_rng(0), model.state_dim)
     return initial_states if isinstance(initial_states, str) else checked
+
+
+PYTHON_BYTES_PER_AGENT = 4096
+"""What ``FlockingEnv`` keeps per robot in Python objects, about: its name, its entries in the spaces, observation and
+info dicts (a full info of ~25 numbers is ~2 kB)."""
+
+
+def check_memory(settings: SwarmSettings, n_swarms: int = 1, python_bytes_per_row: int = PYTHON_BYTES_PER_AGENT,
+                 available: int | None = None) -> int:
+    """The bytes a step of ``n_swarms`` swarms of these settings holds, about (states, inputs, neighbour slots,
+    beta-agent distances, observations, reward terms, and ``python_bytes_per_row`` per robot); ``ValueError``
+    naming the sizes when that exceeds ``available`` bytes (default: 80% of this machine's memory), before
+    anything is allocated, rather than a ``MemoryError`` deep inside a step."""
+    n, m = settings.model.state_dim, settings.model.input_dim
+    k, ko, n_obstacles = settings.max_neighbours, settings.max_obstacles, len(settings.scenario.obstacles)
+    dim = observation_size(k, ko) if settings.obs_mode == "flat" else (k + 1) * (n + 1) + 3 * ko + 3
+    per_row = 8 * (3 * n + 3 * m + 3 * k + 3 * n_obstacles + 2 * dim + 16) + int(python_bytes_per_row)
+    rows = int(n_swarms) * settings.n_agents
+    need = rows * per_row
+    if available is None:
+        available = _physical_memory()
+        if available is None:
+            return need
+        available = int(0.8 * available)
+    if need > available:
+        sizes = f"n_envs={n_swarms} swarms of n_agents={settings.n_agents} robots" if n_swarms != 1 else \
+            f"n_agents={settings.n_agents}"
+        raise ValueError(f"{sizes} need about "
+                         f"{need / 2**30:.1f} GiB for a step, more than the {available / 2**30:.1f} GiB available: "
+                         "use fewer robots (or swarms), or fewer observation slots")
+    return need
+
+
+def _physical_memory() -> int | None:
+    """This machine's memory in bytes, where the OS tells it (POSIX), else None."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 MAX_FREE_SLOTS = 64

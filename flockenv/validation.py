@@ -48,15 +48,33 @@ def optional_real(name: str, value: Any, **bounds: Any) -> float | None:
     return None if value is None else real(name, value, **bounds)
 
 
-def integer(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``; ``ValueError`` naming ``name`` for a fraction, a bool or a string (a whole
-    float such as 5.0 passes and becomes 5: store the returned int)."""
+def integer(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
+    """``value`` as an int >= ``minimum`` (and <= ``maximum`` if given); ``ValueError`` naming ``name`` for a
+    fraction, a bool or a string (a whole float such as 5.0 passes and becomes 5: store the returned int)."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or \
             not (isinstance(value, numbers.Integral) or (math.isfinite(value) and float(value).is_integer())):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be at most {maximum}, got {value!r}")
     return int(value)
+
+
+def integers(name: str, value: Any, minimum: int, maximum: int | None = None) -> tuple[int, ...]:
+    """``value`` as a non-empty tuple of ints (a tuple, list or 1-D array), each checked by :func:`integer`
+    (``name[i]``)."""
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__len__") or not len(value) \
+            or np.ndim(value) != 1:
+        raise ValueError(f"{name} must be a sequence of integers >= {minimum}, got {value!r}")
+    return tuple(integer(f"{name}[{i}]", v, minimum, maximum) for i, v in enumerate(value))
+
+
+def mapping(name: str, value: Any) -> dict[str, Any]:
+    """``value`` as a dict with string keys; ``ValueError`` naming ``name`` for anything else."""
+    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+        raise ValueError(f"{name} must be a dict of NAME: VALUE, got {value!r} ({type(value).__name__})")
+    return dict(value)
 
 
 def boolean(name: str, value: Any) -> bool:

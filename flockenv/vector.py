@@ -30,27 +30,22 @@ except ImportError:  # pragma: no cover - exercised only without the "rl" extra
     VecEnvIndices = VecEnvObs = VecEnvStepReturn = Any
 
 from flockenv import settings
+from flockenv.adapter import SwarmAdapter
 from flockenv.core import (
-    ADAPTER_MAX_STEPS,
-    AGENT_INFO_KEYS,
     BLOCK_ROWS,
     INFO_MODES,
-    REWARD_INFO_KEYS,
-    SUMMARY_INFO_KEYS,
     SWARM_INFO_KEYS,
     SwarmCore,
     check_reset_options,
 )
-from flockenv.dynamics import Dynamics
-from flockenv.rewards import TERM_NAMES, RewardConfig
-from flockenv.scenarios import Scenario
+from flockenv.rewards import TERM_NAMES
 from flockenv.validation import integer
 
 BATCHED_INFO_MODES = tuple(mode for mode in INFO_MODES if mode != "verbose")
 """The :data:`~flockenv.core.INFO_MODES` of the batched env (no neighbour names)."""
 
 
-class BatchedFlockingEnv(VecEnv):
+class BatchedFlockingEnv(SwarmAdapter, VecEnv):
     """B independent flocking swarms of N robots as one SB3 ``VecEnv`` of ``B * N`` single-robot rows.
 
     ## Description
@@ -135,15 +130,8 @@ class BatchedFlockingEnv(VecEnv):
                 raise ValueError(f"BatchedFlockingEnv has no {name}; use FlockingEnv({name}=...) for one swarm")
         self.settings = settings.make_settings(neighbour_search=neighbour_search, **env_kwargs)
         s = self.settings
-        self.scenario: Scenario = s.scenario
-        self.model: Dynamics = s.model
-        self.reward_config: RewardConfig = s.reward
-        self.dt, self.transient_skip = s.scenario.dt, s.transient_skip
-        self.max_neighbours, self.max_obstacles, self.obs_mode = s.max_neighbours, s.max_obstacles, s.obs_mode
+        settings.check_memory(s, n_envs, python_bytes_per_row=512)  # B swarms' arrays (and a dict or two per row)
         self.n_swarms = int(n_envs)
-        self.n_agents = self.scenario.n_agents
-        self.neighbour_search = s.neighbour_search
-        """The neighbour search of the step: "dense", "grid" or "kdtree" (the same neighbours)."""
         self.info_mode = infos
         self.render_mode = None
         super().__init__(self.n_swarms * self.n_agents, settings.observation_space(s), settings.action_space(s))
@@ -257,8 +245,6 @@ class BatchedFlockingEnv(VecEnv):
 
     # ------------------------------------------------------------------ extras
 
-    max_steps = ADAPTER_MAX_STEPS
-
     @property
     def states(self) -> np.ndarray:
         """Current states (B, N, n) (a copy)."""
@@ -312,19 +298,15 @@ class BatchedFlockingEnv(VecEnv):
         return [int(i) for i in indices]
 
     def _action_array(self, actions: Any) -> np.ndarray:
-        m = self.model.input_dim
-        raw = np.asarray(actions)
-        if raw.dtype.kind not in "fiu":
-            raise ValueError(f"actions must be real numbers, got an array of {raw.dtype}")
+        m, raw = self.model.input_dim, np.asarray(actions)
         if raw.shape not in ((self.num_envs, m), (self.num_envs * m,)):  # another shape would mix up the rows
             raise ValueError(f"actions must have shape ({self.num_envs}, {m}) (one row per robot) or "
                              f"({self.num_envs * m},) (those rows flat), got {raw.shape}")
-        u = raw.astype(float).reshape(self.num_envs, m)
-        if not np.isfinite(u).all():
-            r = int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])
-            b, i = divmod(r, self.n_agents)
-            raise ValueError(f"action of row {r} (swarm {b}, robot_{i}) is not finite: {u[r]}")
-        return u
+        return self._core.checked_inputs(raw.reshape(self.num_envs, m), self._row_name)
+
+    def _row_name(self, r: int) -> str:
+        b, i = divmod(r, self.n_agents)
+        return f"row {r} (swarm {b}, robot_{i})"
 
     @staticmethod
     def _row_observation(obs: np.ndarray | dict[str, np.ndarray], r: int) -> np.ndarray | dict[str, np.ndarray]:
@@ -352,15 +334,8 @@ class BatchedFlockingEnv(VecEnv):
     def _step_infos(self, saturated: np.ndarray) -> list[dict[str, Any]]:
         """``FlockingEnv``'s per-row infos (``infos="full"``, :data:`~flockenv.env.INFO_KEYS`) with
         ``copy_index`` and ``agent_index``."""
-        core, N = self._core, self.n_agents
-        nbrs = core.neighbours()  # the blocks' graphs joined once for all three uses
-        j_q = core.lattice_irregularity(nbrs)
-        summaries = core.summaries(np.arange(self.n_swarms), j_q)
-        per_swarm = [{**swarm, **{key: getattr(summary, key[len("summary_"):]) for key in SUMMARY_INFO_KEYS}}
-                     for swarm, summary in zip(core.swarm_metrics(j_q, nbrs), summaries, strict=True)]
-        degree = nbrs.degree.tolist()
-        rows = zip(degree, saturated.tolist(), core.saturation_count.tolist(), *core.reward_terms.tolist(),
-                   strict=True)
-        keys = AGENT_INFO_KEYS + REWARD_INFO_KEYS
-        return [{**per_swarm[r // N], **dict(zip(keys, row, strict=True)), "copy_index": r // N, "agent_index": r % N}
-                for r, row in enumerate(rows)]
+        rows = self._core.info_rows(saturated, self._core.reward_terms)
+        N = self.n_agents
+        for r, info in enumerate(rows):
+            info["copy_index"], info["agent_index"] = divmod(r, N)
+        return rows

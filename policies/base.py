@@ -19,6 +19,7 @@ import numpy as np
 
 from flockenv.dynamics import Dynamics
 from flockenv.scenarios import Scenario
+from flockenv.settings import SwarmSettings
 
 STARTUPS = ("algorithm", "original")
 """How a controller's first control step (k = 0) sees its neighbours:
@@ -66,24 +67,29 @@ class FlockingPolicy(ABC):
         return None
 
     def reset(self, env: Any) -> None:
-        """Bind to ``env`` (a FlockingEnv, possibly wrapped) and clear all memory."""
+        """Bind to ``env`` (a FlockingEnv, possibly wrapped: its ``unwrapped.settings``, the checked
+        :class:`~flockenv.settings.SwarmSettings`) and clear all memory."""
         base = getattr(env, "unwrapped", env)
-        if getattr(base, "obs_mode", None) != self.obs_mode:
+        settings = getattr(base, "settings", None)
+        if not isinstance(settings, SwarmSettings):
+            raise TypeError(f"{type(self).__name__}.reset needs a flocking env (its unwrapped env has the "
+                            f"SwarmSettings as .settings), got {type(base).__name__}")
+        if settings.obs_mode != self.obs_mode:
             raise ValueError(f"{type(self).__name__} reads obs_mode={self.obs_mode!r} observations, "
-                             f"but the env has obs_mode={getattr(base, 'obs_mode', None)!r}")
-        env_dt = getattr(base, "dt", None)
-        if self.dt is not None and env_dt is not None and not np.isclose(env_dt, self.dt):
+                             f"but the env has obs_mode={settings.obs_mode!r}")
+        env_dt = settings.scenario.dt
+        if self.dt is not None and not np.isclose(env_dt, self.dt):
             raise ValueError(f"{getattr(self, 'name', type(self).__name__)} runs at dt={self.dt} s but the env at "
                              f"dt={env_dt} s: build the env with dt=policy.dt (policies.registry.make_env does)")
         dtype = self.env_kwargs.get("dtype")
-        if dtype is not None and np.dtype(dtype) != getattr(base, "dtype", np.dtype(dtype)):
+        if dtype is not None and np.dtype(dtype) != settings.dtype:
             warnings.warn(f"{type(self).__name__} expects dtype={dtype!r} observations, the env gives "
-                          f"{getattr(base, 'dtype', None)}: its inputs are rounded, and results differ from the "
+                          f"{settings.dtype}: its inputs are rounded, and results differ from the "
                           f"reference runs (make the env with dtype={dtype!r})", stacklevel=2)
         self.agents = list(base.possible_agents)
         self.index = {a: i for i, a in enumerate(self.agents)}
-        self.model = base.model
-        self.scenario = base.scenario
+        self.model = settings.model
+        self.scenario = settings.scenario
         self.info = {}
 
     def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:

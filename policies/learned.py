@@ -1,5 +1,5 @@
-"""Learned flocking policies: a parameter-shared SB3 model (``experiments/train_rl.py``), the distilled students
-(:mod:`policies.student`, :func:`pretrained`) and trivial baselines.
+"""Learned flocking policies: a parameter-shared SB3 model (``experiments/train_rl.py``), which also plays the
+distilled students (:mod:`policies.student`), and trivial baselines.
 
 :class:`SB3Policy` loads what ``train_rl`` writes into its output folder::
 
@@ -10,7 +10,7 @@
 Only the files in the model's own folder are read (a model without its own statistics is refused, never
 given another run's). **An SB3 ``.zip`` and a ``.pkl`` execute code when loaded**: load only models you
 trust. A distilled student (``STEM.npz`` + ``STEM.json``, :func:`policies.student.load_student`, and the
-shipped :func:`pretrained` ones) is plain weights and JSON and runs no code when loaded.
+shipped :func:`policies.student.pretrained` ones) is plain weights and JSON and runs no code when loaded.
 
 :class:`SB3Policy` acts for every robot with one batched ``model.predict(deterministic=True)`` call on the
 normalised flat observations. ``env_kwargs`` carries the observation layout of training
@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from flockenv.dynamics import dynamics_name
+from flockenv.settings import action_space, observation_space
 from policies.base import FlockingPolicy
 
 LAYOUT_KEYS = ("max_neighbours", "max_obstacles", "dynamics")
@@ -136,23 +137,23 @@ class SB3Policy(FlockingPolicy):
 
     def reset(self, env: Any) -> None:
         super().reset(env)
-        base = getattr(env, "unwrapped", env)
-        shape = tuple(base.observation_space(self.agents[0]).shape)
+        settings = getattr(env, "unwrapped", env).settings  # the env's checked settings (FlockingPolicy.reset)
+        shape = tuple(observation_space(settings).shape)
         if shape != self.obs_shape:
-            layout = {k: getattr(base, k, None) for k in ("max_neighbours", "max_obstacles")}
+            layout = {k: getattr(settings, k) for k in ("max_neighbours", "max_obstacles")}
             raise ValueError(f"{self.name}: the env's flat observations have shape {shape} (layout {layout}), the "
                              f"model was trained on {self.obs_shape} (env kwargs {self.env_kwargs}); build the env "
                              f"with the training's max_neighbours/max_obstacles/dynamics")
-        act = base.action_space(self.agents[0])
+        act = action_space(settings)
         if tuple(act.shape) != self.low.shape:
             raise ValueError(f"{self.name}: the env's actions have shape {act.shape}, the model's {self.low.shape}")
         if not (np.allclose(act.low, self.low) and np.allclose(act.high, self.high)):
             raise ValueError(f"{self.name}: the env's input bounds are {act.high.tolist()}, the model was trained "
                              f"with {self.high.tolist()} (u_max): its actions would mean other forces")
         trained = self.env_kwargs.get("dynamics")
-        if trained is not None and trained != dynamics_name(base.model):
+        if trained is not None and trained != dynamics_name(settings.model):
             raise ValueError(f"{self.name}: trained on dynamics={trained!r}, the env has "
-                             f"dynamics={dynamics_name(base.model)!r}: its actions would mean other inputs")
+                             f"dynamics={dynamics_name(settings.model)!r}: its actions would mean other inputs")
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """Apply the saved VecNormalize statistics (as ``VecNormalize.normalize_obs``)."""
@@ -169,7 +170,10 @@ class SB3Policy(FlockingPolicy):
         """The deterministic inputs (M, m) for M flat observations (M, D), as float32 (no env needed: e.g. a
         DAgger student acting on ``FlockingEnv.flat_observations()``; ``agents`` is not read)."""
         observations = np.asarray(observations, dtype=np.float32)
-        with _torch_threads(1 if len(observations) < ONE_THREAD_BELOW else None):
+        if getattr(self.sb3_model, "needs_torch", True):
+            with _torch_threads(1 if len(observations) < ONE_THREAD_BELOW else None):
+                actions, _ = self.sb3_model.predict(self.normalize(observations), deterministic=True)
+        else:  # a student's numpy actor (policies.student.NumpyActor)
             actions, _ = self.sb3_model.predict(self.normalize(observations), deterministic=True)
         return np.clip(np.asarray(actions, dtype=np.float64).reshape(len(observations), -1), self.low, self.high)
 
@@ -194,21 +198,18 @@ def _torch_threads(n: int | None):
             torch.set_num_threads(before)
 
 
-PRETRAINED = ("obstacles", "free_flocking")
-"""The scenarios a distilled student ships for (``policies/data/distilled_<scenario>.npz`` + ``.json``)."""
+def __getattr__(name: str) -> Any:
+    """``pretrained`` and ``PRETRAINED``, moved to :mod:`policies.student`: deprecated aliases. The import is lazy
+    because :mod:`policies.student` imports this module (:class:`SB3Policy`); this compatibility shim is the only
+    import of it here, so there is no circle at import time."""
+    if name in ("pretrained", "PRETRAINED"):
+        import warnings
 
+        from policies import student
 
-def pretrained(scenario: str = "obstacles") -> SB3Policy:
-    """The shipped student distilled from NLDMPF on ``scenario`` (``python -m experiments.distill`` made it; plain
-    weights and JSON, no code runs when loading), named ``distilled``."""
-    from importlib import resources
-
-    from policies.student import load_student
-
-    if scenario not in PRETRAINED:
-        raise ValueError(f"no pretrained policy for scenario {scenario!r}; choose one of {PRETRAINED}")
-    with resources.as_file(resources.files("policies").joinpath("data", f"distilled_{scenario}.npz")) as path:
-        return load_student(path, name="distilled")
+        warnings.warn(f"policies.learned.{name} moved to policies.student.{name}", DeprecationWarning, stacklevel=2)
+        return getattr(student, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class ZeroPolicy(FlockingPolicy):

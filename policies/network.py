@@ -28,6 +28,9 @@ import numpy as np
 from flockenv.neighbours import neighbour_pairs
 from flockenv.validation import integer, optional_real, real
 
+MAX_DELAY = 10**9
+"""The longest delay [steps] a network takes (longer than any episode; step counts are 64-bit integers)."""
+
 
 @dataclass(frozen=True)
 class Message:
@@ -43,7 +46,7 @@ class Network:
     """Delivers the messages of one step; loss and delay are left to subclasses."""
 
     def __init__(self, comm_range: float | None = None) -> None:
-        optional_real("comm_range", comm_range, positive=True)
+        comm_range = optional_real("comm_range", comm_range, positive=True)
         self.comm_range = comm_range
         """Range [m] within which a message arrives; None = the scenario's r_c."""
         self._range = comm_range if comm_range is not None else np.inf
@@ -194,10 +197,10 @@ class DelayedNetwork(Network):
 
     def __init__(self, delay: int, max_delay: int | None = None, comm_range: float | None = None) -> None:
         super().__init__(comm_range)
-        integer("delay", delay, 0)
+        delay = integer("delay", delay, 0, MAX_DELAY)
         if max_delay is not None:
-            integer("max_delay", max_delay, int(delay))
-        self.delay, self.max_delay = int(delay), None if max_delay is None else int(max_delay)
+            max_delay = integer("max_delay", max_delay, delay, MAX_DELAY)
+        self.delay, self.max_delay = delay, max_delay
 
     def delays(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:
         if self.max_delay is None:
@@ -210,8 +213,7 @@ class LossyDelayedNetwork(BernoulliLossNetwork):
 
     def __init__(self, p: float, delay: int, comm_range: float | None = None) -> None:
         super().__init__(p, comm_range)
-        integer("delay", delay, 0)
-        self.delay = int(delay)
+        self.delay = integer("delay", delay, 0, MAX_DELAY)
 
     def delays(self, receivers: np.ndarray, senders: np.ndarray) -> np.ndarray:
         return np.full(len(receivers), self.delay, dtype=np.int64)

@@ -31,9 +31,10 @@ import numpy as np
 
 from flockenv.dynamics import rollout
 from flockenv.geometry import lookahead_reference
-from flockenv.validation import integer, optional_real, real
+from flockenv.scenarios import MAX_EPSILON
+from flockenv.validation import integer, mapping, optional_real, real
 from policies.base import FlockingPolicy, check_startup, neighbours_known
-from policies.network import IdealNetwork, Network
+from policies.network import MAX_DELAY, IdealNetwork, Network
 from policies.ocp import CostWeights, Iterate, LocalProblems, NLDMPFProblem
 from policies.sqp import SQPResult, SQPSettings, SQPSolver, check_qp_solver, check_workers
 
@@ -45,6 +46,9 @@ PHASES = ("messages", "local_problems", "linearise", "qps", "line_search", "othe
 agents' NLP data and warm starts, then the SQP's (:data:`policies.sqp.SQP_PHASES`), and the rest."""
 
 
+MAX_HORIZON = 1000
+"""The longest prediction horizon H_p [steps] (300 s at the paper's dt; each agent's QP grows with H_p)."""
+
 BACKEND_OPTIONS = ("qp_solver", "workers")
 """The fields of :class:`NLDMPFConfig` that choose how its SQP is computed, not what it computes (the scripts'
 ``--qp-solver`` and ``--nldmpf-workers``)."""
@@ -53,7 +57,7 @@ BACKEND_OPTIONS = ("qp_solver", "workers")
 def backend_for(solver: str, options: dict[str, Any] | None) -> dict[str, Any]:
     """The backend options (:data:`BACKEND_OPTIONS`) of NLDMPF with ``solver``: as given for the exact solver, none
     (Clarabel, one thread) for the original's, whose dense quasi-Newton QPs only Clarabel takes. Checked here."""
-    options = dict(options or {})
+    options = mapping("nldmpf backend options", options or {})
     unknown = sorted(set(options) - set(BACKEND_OPTIONS))
     if unknown:
         raise ValueError(f"unknown NLDMPF backend option(s) {unknown}; choose from {BACKEND_OPTIONS}")
@@ -105,16 +109,17 @@ class NLDMPFConfig:
                              f"{type(self.weights).__name__} and {type(self.sqp).__name__}")
         check_qp_solver(self.qp_solver, self.sqp.hessian)
         check_workers(self.workers, self.qp_solver)
-        object.__setattr__(self, "horizon", integer("horizon", self.horizon, 1))  # 5.0 -> 5
-        real("epsilon", self.epsilon, positive=True)
+        object.__setattr__(self, "workers", int(self.workers))  # 2.0 -> 2
+        object.__setattr__(self, "horizon", integer("horizon", self.horizon, 1, MAX_HORIZON))  # 5.0 -> 5
+        object.__setattr__(self, "epsilon", real("epsilon", self.epsilon, positive=True, high=MAX_EPSILON))
         for name in ("d", "d_beta", "d_l", "dt"):  # None: the scenario's (dt: any)
-            optional_real(name, getattr(self, name), positive=True)
-        object.__setattr__(self, "max_plan_age", integer("max_plan_age", self.max_plan_age, 0))
+            object.__setattr__(self, name, optional_real(name, getattr(self, name), positive=True))
+        object.__setattr__(self, "max_plan_age", integer("max_plan_age", self.max_plan_age, 0, MAX_DELAY))
 
     @classmethod
     def from_paper(cls, scenario: str = "obstacles", n_sqp: int | None = None, solver: str = "exact",
                    **overrides: Any) -> NLDMPFConfig:
-        """The original run's settings (``flockenv/data/controller_configs.json``).
+        """The original run's settings (``policies/data/controller_configs.json``).
 
         ``scenario`` is ``"free_flocking"`` (Q_alpha^+ = 1) or ``"obstacles"`` (Q_alpha^+ = 0.1,
         N_SQP = 10). ``n_sqp`` picks N_SQP (free flocking was run with 1, 3, 10, 100). The
@@ -128,7 +133,7 @@ class NLDMPFConfig:
         """
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-        configs = json.loads(resources.files("flockenv").joinpath("data", "controller_configs.json").read_text())
+        configs = json.loads(resources.files("policies").joinpath("data", "controller_configs.json").read_text())
         if scenario == "free_flocking":
             key = f"nldmpf_free_flocking_NSQP_{n_sqp if n_sqp is not None else 10}"
         elif scenario == "obstacles":
@@ -183,14 +188,16 @@ class NLDMPF(FlockingPolicy):
 
     def reset(self, env: Any) -> None:
         super().reset(env)
-        base = getattr(env, "unwrapped", env)
         cfg, sc = self.config, self.scenario
-        if cfg.dt is not None and not np.isclose(base.dt, cfg.dt):
-            raise ValueError(f"NLDMPF is configured for dt={cfg.dt} s but the env runs at dt={base.dt} s; "
+        if cfg.dt is not None and not np.isclose(sc.dt, cfg.dt):
+            raise ValueError(f"NLDMPF is configured for dt={cfg.dt} s but the env runs at dt={sc.dt} s; "
                              "build the env with dt=policy.dt or set NLDMPFConfig(dt=None)")
         self.d = sc.d if cfg.d is None else cfg.d
         self.d_beta = sc.d_beta if cfg.d_beta is None else cfg.d_beta
         self.d_l = sc.d_l if cfg.d_l is None else cfg.d_l
+        if self.d >= sc.r_c:
+            raise ValueError(f"NLDMPF's d={self.d} m must be smaller than the env's r_c={sc.r_c} m (a neighbour at "
+                             "the desired distance would be out of range): set NLDMPFConfig(d=...) below r_c")
         self.problem = NLDMPFProblem(self.model, cfg.horizon, cfg.epsilon, self.d, self.d_beta, cfg.weights,
                                      compiled=cfg.qp_solver == "batched", workers=cfg.workers)
         self.solver = SQPSolver(self.problem, cfg.qp_solver, cfg.workers)

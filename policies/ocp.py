@@ -54,10 +54,10 @@ class CostWeights:
 
     def __post_init__(self) -> None:
         for name in ("q_rep", "q_attr", "q_obs"):
-            real(name, getattr(self, name), positive=True)  # Q_alpha^-, Q_alpha^+, Q_beta > 0
+            object.__setattr__(self, name, real(name, getattr(self, name), positive=True))  # Q_alpha^-, ^+, Q_beta > 0
         for name, bounds in (("input_weight", {"positive": True}), ("align_weight", {"nonnegative": True}),
                              ("ref_weight", {"nonnegative": True})):
-            real_sequence(name, getattr(self, name), **bounds)
+            object.__setattr__(self, name, real_sequence(name, getattr(self, name), **bounds))  # floats, a tuple
 
 
 @dataclass
@@ -183,7 +183,9 @@ class NLDMPFProblem:
     # ------------------------------------------------------------------ evaluation
 
     def state_weights(self, probs: LocalProblems) -> tuple[np.ndarray, np.ndarray]:
-        """W = nu Q_x + Q_gamma (B, n) and the target x^t (B, H, n) of the state cost (cached per batch)."""
+        """The state cost's weight w_state = nu Q_x + Q_gamma (B, n) and target x^t (B, H, n) (cached per batch):
+        eq. 15's sum_j ||X - Xhat_j||^2_{Q_x} plus eq. 20's ||X - X^r||^2_{Q_gamma} is
+        ||X - x^t||^2_{w_state} + const (nu neighbours)."""
         if "state_weights" not in probs.cache:
             probs.cache["state_weights"] = self._state_weights(probs)
         return probs.cache["state_weights"]
@@ -191,34 +193,34 @@ class NLDMPFProblem:
     def _state_weights(self, probs: LocalProblems) -> tuple[np.ndarray, np.ndarray]:
         nu = probs.n_neighbours[:, None].astype(float)
         Qg = probs.has_ref[:, None] * self.Qg
-        W = nu * self.Qx + Qg
+        w_state = nu * self.Qx + Qg
         nb_sum = np.sum(probs.nb_pred * probs.nb_mask[:, :, None, None], axis=1)  # (B, H, n)
         num = self.Qx * nb_sum + (Qg * probs.x_ref)[:, None, :]
-        x_target = np.divide(num, W[:, None, :], out=np.zeros_like(num), where=W[:, None, :] > 0)
-        return W, x_target
+        x_target = np.divide(num, w_state[:, None, :], out=np.zeros_like(num), where=w_state[:, None, :] > 0)
+        return w_state, x_target
 
     def cost(self, probs: LocalProblems, it: Iterate) -> np.ndarray:
         """Objective (28) per agent, up to a constant that does not depend on Z."""
-        W, xt = self.state_weights(probs)
+        w_state, xt = self.state_weights(probs)
         w = self.weights
-        return (np.sum(self.R * it.U**2, axis=(1, 2)) + np.sum(W[:, None] * (it.X - xt) ** 2, axis=(1, 2))
+        return (np.sum(self.R * it.U**2, axis=(1, 2)) + np.sum(w_state[:, None] * (it.X - xt) ** 2, axis=(1, 2))
                 + w.q_rep * np.sum(it.s_minus**2, axis=(1, 2)) + w.q_attr * np.sum(it.s_plus**2, axis=(1, 2))
                 + w.q_obs * np.sum(it.s_beta**2, axis=(1, 2)))
 
     def cost_directional_derivative(self, probs: LocalProblems, it: Iterate, step: Iterate) -> np.ndarray:
-        W, xt = self.state_weights(probs)
+        w_state, xt = self.state_weights(probs)
         w = self.weights
         return 2.0 * (np.sum(self.R * it.U * step.U, axis=(1, 2))
-                      + np.sum(W[:, None] * (it.X - xt) * step.X, axis=(1, 2))
+                      + np.sum(w_state[:, None] * (it.X - xt) * step.X, axis=(1, 2))
                       + w.q_rep * np.sum(it.s_minus * step.s_minus, axis=(1, 2))
                       + w.q_attr * np.sum(it.s_plus * step.s_plus, axis=(1, 2))
                       + w.q_obs * np.sum(it.s_beta * step.s_beta, axis=(1, 2)))
 
     def cost_gradient(self, probs: LocalProblems, it: Iterate) -> Iterate:
         """Gradient of the objective (28) with respect to Z = (U, X, s-, s+, s_b), per agent."""
-        W, xt = self.state_weights(probs)
+        w_state, xt = self.state_weights(probs)
         w = self.weights
-        return Iterate(2.0 * self.R * it.U, 2.0 * W[:, None] * (it.X - xt), 2.0 * w.q_rep * it.s_minus,
+        return Iterate(2.0 * self.R * it.U, 2.0 * w_state[:, None] * (it.X - xt), 2.0 * w.q_rep * it.s_minus,
                        2.0 * w.q_attr * it.s_plus, 2.0 * w.q_obs * it.s_beta)
 
     def lagrangian_gradient(self, probs: LocalProblems, it: Iterate, lin: Linearisation,
@@ -314,12 +316,12 @@ class NLDMPFProblem:
             Gb = -sigma_map_gradient(zb, self.eps)
         e = delta - np.sum(G * q[:, :, None], axis=-1)
         eb = delta_b - np.sum(Gb * q[:, :, None], axis=-1)
-        W, x_target = self.state_weights(probs)
+        w_state, x_target = self.state_weights(probs)
         lin = Linearisation(A, B, c, G, e, Gb, eb, x_target)
         if duals is not None:
             n = self.model.state_dim
             M = np.zeros(it.X.shape + (n,))
-            M[..., np.arange(n), np.arange(n)] = 2.0 * W[:, None, :]  # exact cost Hessian (Remark 1)
+            M[..., np.arange(n), np.arange(n)] = 2.0 * w_state[:, None, :]  # exact cost Hessian (Remark 1)
             # dynamics row l: x_l - f(x_{l-1}, u_l) = 0 puts -lam * d2f on x_{l-1}
             M[:, :-1] -= self.model.curvature(it.X[:, :-1], it.U[:, 1:], duals["dyn"][:, 1:])
             # distance rows: +-lam * d2 sigma(q_j - q_l) on q_l (eqs. 8-9, 24)
@@ -329,7 +331,7 @@ class NLDMPFProblem:
             M[..., :2, :2] -= np.einsum("bhw,bhwij->bhij", w_b, sigma_map_hessian(zb, self.eps))
             vals, vecs = np.linalg.eigh(M)
             M = np.einsum("...ik,...k,...jk->...ij", vecs, np.maximum(vals, 0.0), vecs)  # PSD projection
-            grad = 2.0 * W[:, None, :] * (it.X - x_target)
+            grad = 2.0 * w_state[:, None, :] * (it.X - x_target)
             lin.x_hessian = M
             lin.x_linear = grad - np.einsum("bhij,bhj->bhi", M, it.X)
         return lin
@@ -349,14 +351,14 @@ class NLDMPFProblem:
                            alpha: np.ndarray | None = None, step: Iterate | None = None) -> np.ndarray:
         """:meth:`evaluate` (no penalties) of agents ``rows`` at ``it + alpha step`` (at ``it`` without a step)
         by :func:`policies.compiled_nlp.evaluate_unicycle`: (3, len(rows))."""
-        W, xt = self.state_weights(probs)
+        w_state, xt = self.state_weights(probs)
         w = self.weights
         if step is None:
             alpha, step = np.zeros(len(probs.x0)), it
         kernel = evaluate_unicycle if self.workers == 1 else evaluate_unicycle_threaded
         return kernel(rows, alpha, probs.x0, *it.arrays(), *step.arrays(), probs.nb_pred, probs.n_neighbours,
-                      probs.beta, probs.n_obstacles, W, xt, self.R, float(w.q_rep), float(w.q_attr), float(w.q_obs),
-                      *self._model_constants())
+                      probs.beta, probs.n_obstacles, w_state, xt, self.R, float(w.q_rep), float(w.q_attr),
+                      float(w.q_obs), *self._model_constants())
 
     def qp_data(self, lin: Linearisation, b: int, n_nb: int, n_obs: int) -> QPData:
         """The unpadded QP data of agent b."""

@@ -125,19 +125,23 @@ class OlfatiSaberConfig:
     def __post_init__(self) -> None:
         check_startup(self.startup)
         positive = ("dt", "epsilon_sigma", "phi_a", "phi_b", "d", "r_c", "d_beta", "handle_length")
+        checked: dict[str, Any] = {}
         for name in positive:
-            real(name, getattr(self, name), positive=True)
+            checked[name] = real(name, getattr(self, name), positive=True)
         for name in ("h_alpha", "h_beta"):
-            real(name, getattr(self, name), low=0.0, high=1.0, open_low=True, open_high=True)
+            checked[name] = real(name, getattr(self, name), low=0.0, high=1.0, open_low=True, open_high=True)
         for name in ("c1_alpha", "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma"):
-            real(name, getattr(self, name), nonnegative=True)
-        boolean("saturate", self.saturate)
+            checked[name] = real(name, getattr(self, name), nonnegative=True)
+        checked["saturate"] = boolean("saturate", self.saturate)
         if self.u_max is not None:
-            reals("u_max", self.u_max, 2, positive=True)
+            checked["u_max"] = reals("u_max", self.u_max, 2, positive=True)
         for name in ("mass", "inertia"):
-            optional_real(name, getattr(self, name), positive=True)
+            checked[name] = optional_real(name, getattr(self, name), positive=True)
+        for name, value in checked.items():  # floats, a tuple (an int such as 10**30 is no numpy number)
+            object.__setattr__(self, name, value)
         if self.phi_a > self.phi_b:
-            raise ValueError(f"OS (15) needs 0 < a <= b, got a={self.phi_a}, b={self.phi_b}")
+            raise ValueError(f"phi_a must not exceed phi_b (OS (15) needs 0 < a <= b), got phi_a={self.phi_a}, "
+                             f"phi_b={self.phi_b}")
         if self.d >= self.r_c:
             raise ValueError(f"d={self.d} must be smaller than r_c={self.r_c}")
         if self.beta_geometry not in BETA_GEOMETRIES:
@@ -161,10 +165,10 @@ class OlfatiSaberConfig:
 
     @classmethod
     def from_paper(cls, **overrides: Any) -> OlfatiSaberConfig:
-        """The original run's settings: ``flockenv/data/controller_configs.json["olfati_saber_obstacle"]``,
+        """The original run's settings: ``policies/data/controller_configs.json["olfati_saber_obstacle"]``,
         with the original simulation's start-up (no neighbours at k = 0, ``startup="original"``), a
         departure from the controller as printed that the paper's Table 1 row comes from."""
-        text = resources.files("flockenv").joinpath("data/controller_configs.json").read_text()
+        text = resources.files("policies").joinpath("data", "controller_configs.json").read_text()
         raw = json.loads(text)["olfati_saber_obstacle"]
         unknown = sorted(set(raw) - set(_PAPER_KEYS) - _PAPER_IGNORED)
         if unknown:

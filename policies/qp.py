@@ -11,7 +11,7 @@ quadratic (Remark 1), so the QP is
          -u_max <= u_l <= u_max,  s-, s+, sb >= 0                    (16), (14.d), (28.e-f)
 
 in the decision vector z = (U, X, s-, s+, s_b) of eq. 27, where q_l are the first two
-entries of x_l, ``W = nu Q_x + Q_gamma`` and ``x^t`` the weighted mean of the neighbours'
+entries of x_l, ``w_state = nu Q_x + Q_gamma`` and ``x^t`` the weighted mean of the neighbours'
 predicted states (alignment, eq. 15) and the reference (eq. 20). Optionally the state
 part of the objective carries the constraints' curvature (a Lagrangian Hessian,
 convexified), ``sum_l 1/2 x_l' M_l x_l + m_l' x_l`` in place of ``||x_l - x_l^t||_W^2``;
@@ -56,11 +56,11 @@ class QPData:
     eb: np.ndarray
     """(H, W) offsets of the linearised delta_eps^beta."""
     x_target: np.ndarray
-    """(H, n) target of the quadratic state cost (W-weighted mean of references)."""
+    """(H, n) target of the quadratic state cost (w_state-weighted mean of references)."""
     x_hessian: np.ndarray | None = None
-    """(H, n, n) Hessian blocks M_l of the state part of the QP objective (1/2 x' M x); None = 2 diag(W)."""
+    """(H, n, n) Hessian blocks M_l of the state part of the QP objective (1/2 x' M x); None = 2 diag(w_state)."""
     x_linear: np.ndarray | None = None
-    """(H, n) linear term of the state part; None = -2 W x_target (used with ``x_hessian``)."""
+    """(H, n) linear term of the state part; None = -2 w_state x_target (used with ``x_hessian``)."""
     hessian: np.ndarray | None = None
     """(n_var, n_var) dense P of the whole objective 1/2 z' P z + p' z (QPs built with ``full_hessian``)."""
     linear: np.ndarray | None = None
@@ -73,8 +73,8 @@ class QPWeights:
 
     R: np.ndarray
     """(m,) input weight per step (R = I_Hp kron diag(R))."""
-    W: np.ndarray
-    """(n,) state weight per step: nu * Q_x + Q_gamma."""
+    w_state: np.ndarray
+    """(n,) state weight per step: nu * Q_x + Q_gamma (eqs. 15, 20)."""
     q_rep: float
     """Q_alpha^-: weight of the repulsive slacks s-."""
     q_attr: float
@@ -159,7 +159,7 @@ class ClarabelQP:
         self._pb = tuple(np.argwhere(pattern_B).T)
         self.full_hessian = bool(full_hessian)
         self._compile_constraints(*self._constraint_entries())
-        self._w_x = np.tile(weights.W, L.H)
+        self._w_x = np.tile(weights.w_state, L.H)
         self._hessian_pattern(dense_state_hessian)
         self.cones = [clarabel.ZeroConeT(L.n_eq), clarabel.NonnegativeConeT(self.n_rows - L.n_eq)]
         self.settings = settings if settings is not None else default_settings()
@@ -262,7 +262,7 @@ class ClarabelQP:
         every x_l (explicit zeros), so that a Lagrangian Hessian can be written in place.
         """
         L, w = self.layout, self.weights
-        diag = 2.0 * np.concatenate([np.tile(w.R, L.H), np.tile(w.W, L.H), np.full(L.H * L.V, w.q_rep),
+        diag = 2.0 * np.concatenate([np.tile(w.R, L.H), np.tile(w.w_state, L.H), np.full(L.H * L.V, w.q_rep),
                                      np.full(L.H * L.V, w.q_attr), np.full(L.H * L.W, w.q_obs)])
         if not dense_state_hessian:
             return sparse.diags(diag, format="csc")
@@ -390,7 +390,7 @@ def build_cvxpy_qp(layout: QPLayout, weights: QPWeights, u_max: np.ndarray, stat
         cost += sum(cp.sum_squares(par["F"][ell] @ X[ell]) for ell in range(H)) + cp.sum(cp.multiply(par["m"], X))
     else:
         # sum_j ||X - Xhat_j||^2_Qx + ||X - X^r||^2_Qgamma = ||X - x_target||^2_W + const (eqs. 15, 20)
-        cost += cp.sum(cp.multiply(np.broadcast_to(w.W, (H, n)), cp.square(X - par["x_target"])))
+        cost += cp.sum(cp.multiply(np.broadcast_to(w.w_state, (H, n)), cp.square(X - par["x_target"])))
     if V:
         cost += w.q_rep * cp.sum_squares(sm) + w.q_attr * cp.sum_squares(sp)  # eq. 15
     if W:

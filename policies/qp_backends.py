@@ -21,6 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from flockenv.validation import integer
 from policies.condensed_qp import SOLVED as CONDENSED_SOLVED
 from policies.condensed_qp import solve_condensed_qps_of, solve_condensed_qps_threaded
 from policies.ocp import Iterate, Linearisation, LocalProblems, NLDMPFProblem, flat_variables
@@ -35,8 +36,10 @@ agent by agent (:class:`policies.qp.ClarabelQP`, the QP as written in cvxpy by :
 
 def check_workers(workers: int, qp_solver: str) -> None:
     """Raise a ValueError naming the problem if ``workers`` is not a thread count the backend can use."""
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    try:
+        integer("workers", workers, 1)
+    except ValueError:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}") from None
     if workers > 1 and qp_solver != "batched":
         raise ValueError(f"workers={workers} spreads the compiled kernels of qp_solver='batched' over threads; "
                          f"qp_solver={qp_solver!r} runs in one thread (use qp_solver='batched' or workers=1)")
@@ -84,9 +87,9 @@ class ClarabelBackend(QPBackend):
         qp = self._qps.get(key)
         if qp is None:
             layout = QPLayout(problem.H, problem.model.state_dim, problem.model.input_dim, key[0], key[1])
-            W = n_nb * problem.Qx + (problem.Qg if has_ref else 0.0)
+            w_state = n_nb * problem.Qx + (problem.Qg if has_ref else 0.0)  # nu Q_x + Q_gamma (eqs. 15, 20)
             w = problem.weights
-            weights = QPWeights(problem.R, W, w.q_rep, w.q_attr, w.q_obs)
+            weights = QPWeights(problem.R, w_state, w.q_rep, w.q_attr, w.q_obs)
             qp = ClarabelQP(layout, weights, problem.u_max, problem._pattern_A, problem._pattern_B,
                             dense_state_hessian=hessian == "lagrangian", full_hessian=hessian == "bfgs")
             self._qps[key] = qp
@@ -147,11 +150,11 @@ class BatchedBackend(QPBackend):
               step: Iterate, lam: np.ndarray, duals: dict[str, np.ndarray] | None, hessian: str,
               bfgs: tuple[dict[int, np.ndarray], Iterate] | None = None) -> np.ndarray:
         check_qp_solver("batched", hessian)
-        W, _ = problem.state_weights(probs)
+        w_state, _ = problem.state_weights(probs)
         w = problem.weights
         kernel = solve_condensed_qps_of if self.workers == 1 else solve_condensed_qps_threaded
         U, X, sm, sp, sb, y_dyn, y_plus, y_minus, y_beta, biggest, status, _ = kernel(
-            rows, lin.A, lin.B, lin.c, lin.G, lin.e, lin.Gb, lin.eb, lin.x_target, W, probs.n_neighbours,
+            rows, lin.A, lin.B, lin.c, lin.G, lin.e, lin.Gb, lin.eb, lin.x_target, w_state, probs.n_neighbours,
             probs.n_obstacles, it.U, problem.R, float(w.q_rep), float(w.q_attr), float(w.q_obs), problem.u_max)
         ok = status[rows] == CONDENSED_SOLVED
         done = rows[ok]

@@ -28,7 +28,7 @@ original's quasi-Newton SQP emulated."""
 ALIASES = {"olfati_saber": "olfati-saber", "os": "olfati-saber"}
 POLICY_NAMES = (*NLDMPF_NAMES, "olfati-saber", "distilled")
 """The policies known by name: NLDMPF (both solver modes), Olfati-Saber and ``distilled`` (the shipped student of
-the scenario, :func:`policies.learned.pretrained`)."""
+the scenario, :func:`policies.student.pretrained`)."""
 
 
 def split_spec(spec: str) -> tuple[str | None, str]:
@@ -86,7 +86,7 @@ def _make(spec: str, scenario: str, nldmpf: dict[str, Any] | None, network: Netw
         return OlfatiSaber.from_paper(network=network, seed=seed)
     check_spec(spec)
     if spec == "distilled":
-        from policies.learned import pretrained
+        from policies.student import pretrained
 
         return pretrained(scenario)
     if spec.endswith((".npz", ".json")):

@@ -45,13 +45,15 @@ class EpisodeRecord:
 
 def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool = True,
                 desc: str | None = None, options: dict | None = None,
-                safety_radius: float = metrics.SAFETY_RADIUS,
+                safety_radius: float | None = None,
                 on_step: Callable[[dict[str, Any], dict[str, float], dict[str, dict]], None] | None = None
                 ) -> EpisodeRecord:
     """Reset ``env`` and ``policy`` and step until every agent is done.
 
-    The record's summary is the env's episode summary plus the collision counts of the trajectory
-    (:func:`flockenv.metrics.collision_counts` with ``safety_radius``: ``collisions``, ``obstacle_entries``).
+    The record's summary is the env's episode summary (:class:`flockenv.metrics.EpisodeSummary`, kept online), its
+    ``collisions`` and ``obstacle_entries`` counted at the env's collision radius (``RewardConfig.collision_radius``,
+    default :data:`flockenv.metrics.SAFETY_RADIUS`); ``safety_radius``: count them at another radius instead, from
+    the trajectory (:func:`flockenv.metrics.collision_counts`).
 
     The policy's per-agent diagnostics (``policy.info``, e.g. QP failures) are merged
     into the step's infos under ``"controller"`` and their counts summed in the record. On an unwrapped env
@@ -91,8 +93,9 @@ def run_episode(env: Any, policy: Any, seed: int | None = None, progress: bool =
     wall = time.perf_counter() - start
     t, states, actions_log = base.trajectory()
     summary = base.episode_summary().as_dict()
-    summary.update(metrics.collision_counts(t, states, base.scenario.obstacle_array, safety_radius,
-                                            base.transient_skip))
+    if safety_radius is not None:
+        summary.update(metrics.collision_counts(t, states, base.scenario.obstacle_array, safety_radius,
+                                                base.transient_skip))
     stats = policy.stats() if hasattr(policy, "stats") else {}
     return EpisodeRecord(getattr(policy, "name", type(policy).__name__), t, states, actions_log, summary, stats,
                          wall, np.asarray(act_times), total_reward, counts)

@@ -90,10 +90,11 @@ class SQPSettings:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "n_sqp", integer("n_sqp", self.n_sqp, 1))  # 10.0 -> 10
-        optional_real("tol", self.tol, positive=True)
-        boolean("line_search", self.line_search)
-        real("armijo_eta", self.armijo_eta, low=0.0, high=1.0, open_low=True, open_high=True)
-        real("backtrack", self.backtrack, low=0.0, high=1.0, open_low=True, open_high=True)
+        object.__setattr__(self, "tol", optional_real("tol", self.tol, positive=True))
+        object.__setattr__(self, "line_search", boolean("line_search", self.line_search))
+        for name in ("armijo_eta", "backtrack"):
+            object.__setattr__(self, name, real(name, getattr(self, name), low=0.0, high=1.0, open_low=True,
+                                                open_high=True))
         object.__setattr__(self, "max_backtracks", integer("max_backtracks", self.max_backtracks, 0))
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
@@ -158,10 +159,11 @@ class SQPSolver:
         lagrangian = settings.hessian == "lagrangian"
         bfgs = settings.hessian == "bfgs"
         current = self.problem.evaluate(probs, it)  # J, |violation|_1, |violation|_inf at the iterate
-        V, W = probs.nb_mask.shape[1], probs.beta_mask.shape[1]
+        max_neighbours, max_obstacles = probs.nb_mask.shape[1], probs.beta_mask.shape[1]  # padded widths V, W
         H = self.problem.H
-        duals = {"dyn": np.zeros_like(it.X), "plus": np.zeros((B, H, V)), "minus": np.zeros((B, H, V)),
-                 "beta": np.zeros((B, H, W))} if lagrangian or bfgs or settings.merit == "powell" else None
+        duals = {"dyn": np.zeros_like(it.X), "plus": np.zeros((B, H, max_neighbours)),
+                 "minus": np.zeros((B, H, max_neighbours)), "beta": np.zeros((B, H, max_obstacles))
+                 } if lagrangian or bfgs or settings.merit == "powell" else None
         hessians: dict[int, np.ndarray] = {}  # BFGS matrices, identity at the first iteration of every call
         penalties: dict[str, np.ndarray] | None = None  # Han-Powell merit weights, one per constraint
         previous: tuple[Iterate, Linearisation] | None = None

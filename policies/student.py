@@ -9,23 +9,34 @@ layout). ``np.load(..., allow_pickle=False)`` and ``json`` read them: unlike an 
 ``VecNormalize`` pickle, a student file cannot execute code. Being an SB3 policy class, the student is also
 the starting point of PPO fine-tuning (``train_rl --init-student``).
 
->>> from policies.student import load_student
+The shipped students (:data:`PRETRAINED`) load by scenario name, :func:`pretrained`:
+
+>>> from policies.student import load_student, pretrained
 >>> policy = load_student("results/distill/student.npz")  # doctest: +SKIP
+>>> shipped = pretrained("obstacles")  # doctest: +SKIP
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import gymnasium
 import numpy as np
 
+from flockenv.validation import choice, integer, integers, real, reals
+from policies.learned import SB3Policy
+
 STUDENT_FORMAT = 1
 """Version of the student files' layout (stored in the JSON)."""
 ACTIVATIONS = ("tanh", "relu")
+MAX_PARAMETERS = 10**8
+"""The largest actor a :class:`StudentSpec` describes (weights and biases; 400 MB of float32)."""
+MAX_LOG_STD = 20.0
+"""The bound on ``|log_std_init|`` (a standard deviation from 2e-9 to 5e8 times the input bounds)."""
 CRITIC_PREFIXES = ("mlp_extractor.value_net.", "value_net.")
 """Parameters of the critic, which a student file leaves out (imitation trains the actor only; PPO fine-tuning
 starts its critic afresh)."""
@@ -52,10 +63,18 @@ class StudentSpec:
     """Initial log standard deviation of the Gaussian action distribution (PPO's exploration)."""
 
     def __post_init__(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
-        if self.obs_dim < 1 or not self.net_arch or min(self.net_arch) < 1:
-            raise ValueError(f"obs_dim and every layer width must be >= 1, got {self.obs_dim}, {self.net_arch}")
+        choice("activation", self.activation, ACTIVATIONS)
+        object.__setattr__(self, "obs_dim", integer("obs_dim", self.obs_dim, 1))
+        object.__setattr__(self, "net_arch", integers("net_arch", self.net_arch, 1))
+        object.__setattr__(self, "action_high", reals("action_high", self.action_high, 2, positive=True))
+        object.__setattr__(self, "log_std_init", real("log_std_init", self.log_std_init, low=-MAX_LOG_STD,
+                                                      high=MAX_LOG_STD))
+        widths = (self.obs_dim, *self.net_arch, len(self.action_high))
+        size = sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))  # weights and biases
+        if size > MAX_PARAMETERS:
+            shown = f"{size:.3g}" if size < 1e300 else "over 1e300"  # (an int beyond any float has no :g)
+            raise ValueError(f"obs_dim={self.obs_dim} and net_arch={self.net_arch} make an actor of {shown} "
+                             f"parameters, more than {MAX_PARAMETERS:.0e}: choose narrower layers")
 
     def spaces(self) -> tuple[gymnasium.spaces.Box, gymnasium.spaces.Box]:
         """The observation and action spaces (those of ``FlockingEnv(obs_mode="flat")``)."""
@@ -100,10 +119,9 @@ class ObsStats:
         return np.clip(out, -self.clip_obs, self.clip_obs).astype(np.float32)
 
 
-def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str, Any]]:
-    """The student of ``STEM.npz`` + ``STEM.json`` (no pickle): (policy, spec, statistics, the JSON)."""
-    import torch
-
+def read_student_arrays(path: str | Path) -> tuple[StudentSpec, ObsStats, dict[str, Any], dict[str, np.ndarray]]:
+    """The checked contents of ``STEM.npz`` + ``STEM.json`` (no pickle, no torch): (spec, statistics, the JSON,
+    the actor's arrays by parameter name)."""
     path = Path(path)
     npz, meta_path = path.with_suffix(".npz"), path.with_suffix(".json")
     for p in (npz, meta_path):
@@ -124,7 +142,6 @@ def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str
         clip_obs, epsilon = float(meta["clip_obs"]), float(meta["epsilon"])
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{meta_path}: a missing or malformed field of the student's spec ({err!r})") from None
-    policy = make_student(spec)
     with np.load(npz, allow_pickle=False) as data:
         missing_arrays = [k for k in ("obs_mean", "obs_var") if k not in data.files]
         if missing_arrays:
@@ -133,8 +150,22 @@ def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str
     bad = [k for k, v in arrays.items() if v.dtype.kind != "f" or not np.all(np.isfinite(v))]
     if bad:
         raise ValueError(f"{npz}: {bad} hold non-finite or non-float values")
-    state = {k.removeprefix("param/"): torch.from_numpy(v) for k, v in arrays.items() if k.startswith("param/")}
     stats = ObsStats(arrays["obs_mean"], arrays["obs_var"], clip_obs, epsilon)
+    if stats.mean.shape != (spec.obs_dim,) or not (np.all(np.isfinite(stats.mean)) and np.all(stats.var >= 0)):
+        raise ValueError(f"{npz}: observation statistics of shape {stats.mean.shape} for obs_dim {spec.obs_dim}")
+    params = {k.removeprefix("param/"): v for k, v in arrays.items() if k.startswith("param/")}
+    return spec, stats, meta, params
+
+
+def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str, Any]]:
+    """The student of ``STEM.npz`` + ``STEM.json`` (no pickle) as an SB3 ``ActorCriticPolicy`` (torch): (policy,
+    spec, statistics, the JSON)."""
+    import torch
+
+    npz, meta_path = Path(path).with_suffix(".npz"), Path(path).with_suffix(".json")
+    spec, stats, meta, params = read_student_arrays(path)
+    policy = make_student(spec)
+    state = {k: torch.from_numpy(v) for k, v in params.items()}
     try:
         missing, unexpected = policy.load_state_dict(state, strict=False)
     except RuntimeError as err:  # a tensor of another shape
@@ -144,9 +175,40 @@ def read_student(path: str | Path) -> tuple[Any, StudentSpec, ObsStats, dict[str
         raise ValueError(f"{npz}: weights do not fit the network of {meta_path} (missing "
                          f"{[k for k in missing if not k.startswith(CRITIC_PREFIXES)]}, unexpected {unexpected})")
     policy.set_training_mode(False)
-    if stats.mean.shape != (spec.obs_dim,) or not (np.all(np.isfinite(stats.mean)) and np.all(stats.var >= 0)):
-        raise ValueError(f"{npz}: observation statistics of shape {stats.mean.shape} for obs_dim {spec.obs_dim}")
     return policy, spec, stats, meta
+
+
+class NumpyActor:
+    """A student's actor as plain numpy (no torch): the deterministic action of SB3's ``ActorCriticPolicy``, the
+    MLP ``mlp_extractor.policy_net`` (Linear, activation, ...) then ``action_net`` (Linear), in float32, clipped to
+    the action box as SB3's ``predict`` clips it. The same actions as torch to float32 rounding (a test pins them
+    to 1e-5), not bit for bit: another matrix product."""
+
+    needs_torch = False
+    """(:class:`~policies.learned.SB3Policy` sets no torch threads around it.)"""
+
+    def __init__(self, spec: StudentSpec, params: dict[str, np.ndarray], source: str | Path = "student") -> None:
+        self.observation_space, self.action_space = spec.spaces()
+        self.activation = {"tanh": np.tanh, "relu": lambda h: np.maximum(h, np.float32(0.0))}[spec.activation]
+        widths = (spec.obs_dim, *spec.net_arch)
+        names = [f"mlp_extractor.policy_net.{2 * k}" for k in range(len(spec.net_arch))] + ["action_net"]
+        shapes = [(b, a) for a, b in zip(widths, widths[1:], strict=False)] + [(len(spec.action_high), widths[-1])]
+        self.layers = []
+        for name, shape in zip(names, shapes, strict=True):
+            weight, bias = params.get(f"{name}.weight"), params.get(f"{name}.bias")
+            if weight is None or bias is None or weight.shape != shape or bias.shape != shape[:1]:
+                found = None if weight is None else weight.shape
+                raise ValueError(f"{source}: weights do not fit the network of its JSON ({name}.weight: expected "
+                                 f"{shape}, found {found})")
+            self.layers.append((np.ascontiguousarray(weight.T, dtype=np.float32), bias.astype(np.float32)))
+
+    def predict(self, observations: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
+        """The mean actions (M, m) of normalised observations (M, D), as SB3's ``predict(deterministic=True)``."""
+        h = np.asarray(observations, dtype=np.float32)
+        for weight, bias in self.layers[:-1]:
+            h = self.activation(h @ weight + bias)
+        weight, bias = self.layers[-1]
+        return np.clip(h @ weight + bias, self.action_space.low, self.action_space.high), None
 
 
 def save_student(path: str | Path, policy: Any, spec: StudentSpec, stats: ObsStats, meta: dict[str, Any]) -> Path:
@@ -164,14 +226,46 @@ def save_student(path: str | Path, policy: Any, spec: StudentSpec, stats: ObsSta
     return path
 
 
-def load_student(path: str | Path, name: str | None = None) -> Any:
-    """A student file as a :class:`~policies.learned.SB3Policy` (plays it like any learned policy)."""
-    from policies.learned import SB3Policy
+BACKENDS = ("auto", "torch", "numpy")
+"""How a student plays: through torch (SB3's policy, as the tables were made), plain numpy (:class:`NumpyActor`, no
+torch needed), or "auto": torch where it is installed, else numpy."""
 
-    policy, _, stats, meta = read_student(path)
+
+def load_student(path: str | Path, name: str | None = None, backend: str = "auto") -> SB3Policy:
+    """A student file as a :class:`~policies.learned.SB3Policy` (plays it like any learned policy), its actor run by
+    torch or numpy (:data:`BACKENDS`)."""
+    choice("backend", backend, BACKENDS)
+    if backend == "auto":
+        backend = "torch" if _has_torch() else "numpy"
+    if backend == "torch":
+        policy, _, stats, meta = read_student(path)
+    else:
+        spec, stats, meta, params = read_student_arrays(path)
+        policy = NumpyActor(spec, params, Path(path).with_suffix(".npz"))
     learned = SB3Policy(policy, stats, meta, stats.clip_obs, stats.epsilon, name=name)
     learned.path = Path(path).with_suffix(".npz")
     return learned
+
+
+def _has_torch() -> bool:
+    """Whether torch and stable-baselines3 can be imported (without importing them)."""
+    from importlib.util import find_spec
+
+    return find_spec("torch") is not None and find_spec("stable_baselines3") is not None
+
+
+PRETRAINED = ("obstacles", "free_flocking")
+"""The scenarios a distilled student ships for (``policies/data/distilled_<scenario>.npz`` + ``.json``)."""
+
+
+def pretrained(scenario: str = "obstacles", backend: str = "auto") -> SB3Policy:
+    """The shipped student distilled from NLDMPF on ``scenario`` (``python -m experiments.distill`` made it; plain
+    weights and JSON, no code runs when loading), named ``distilled``; ``backend``: :func:`load_student`'s (without
+    torch installed, numpy plays it)."""
+    if scenario not in PRETRAINED:
+        raise ValueError(f"no pretrained policy for scenario {scenario!r}; choose one of {PRETRAINED}")
+    with resources.as_file(resources.files("policies").joinpath("data", f"distilled_{scenario}.npz")) as path:
+        return load_student(path, name="distilled", backend=backend)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -181,5 +275,6 @@ def file_sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-__all__ = ["ACTOR_PREFIXES", "CRITIC_PREFIXES", "STUDENT_FORMAT", "actor_parameters", "StudentSpec", "ObsStats",
-           "make_student", "save_student", "read_student", "load_student", "file_sha256"]
+__all__ = ["ACTOR_PREFIXES", "BACKENDS", "CRITIC_PREFIXES", "PRETRAINED", "STUDENT_FORMAT", "actor_parameters",
+           "StudentSpec", "ObsStats", "NumpyActor", "make_student", "save_student", "read_student",
+           "read_student_arrays", "load_student", "pretrained", "file_sha256"]

@@ -39,6 +39,9 @@ BATCHED = {
 SKIPPED_INFO_KEYS = ("TimeLimit.truncated",)
 """Left out of the recorded infos: the time-limit flag (at episode ends only); the batched env's also leave
 out ``connected``, which they gained with issue 14."""
+SAFETY_FIELDS = ("collisions", "obstacle_entries")
+"""Left out of the recorded episode summaries: the collision counts, which they gained with issue 25 (their values
+are checked against :func:`flockenv.metrics.collision_counts` in ``tests/flockenv/test_metrics.py``)."""
 
 
 def numeric(info, skip=SKIPPED_INFO_KEYS):
@@ -90,10 +93,11 @@ def batched(kwargs, steps, out, name):
         rec["rew"].append(rew)
         rec["done"].append(dones)
         rec["info"].append(np.array([numeric(i, SKIPPED_INFO_KEYS + ("connected",)) for i in infos]))
-        ends = [np.r_[i["terminal_observation"].ravel(), numeric(i["episode_summary"]), i["episode"]["r"],
-                      i["TimeLimit.truncated"]] for i in infos if "terminal_observation" in i]
+        ends = [np.r_[i["terminal_observation"].ravel(), numeric(i["episode_summary"], SAFETY_FIELDS),
+                      i["episode"]["r"], i["TimeLimit.truncated"]] for i in infos if "terminal_observation" in i]
         rec["term"].append(np.concatenate(ends) if ends else np.zeros(0))
-        rec["summ"].append(np.array([list(s.values()) for s in venv.episode_summaries()]))
+        rec["summ"].append(np.array([[v for k, v in s.items() if k not in SAFETY_FIELDS]
+                                     for s in venv.episode_summaries()]))
     for key, value in rec.items():
         if key == "term":
             out[f"{name}/{key}"] = np.concatenate(value)

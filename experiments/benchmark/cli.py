@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 from experiments.benchmark import compare, env, nldmpf, student, sweep, vector  # noqa: F401 - importing registers them
 from experiments.benchmark.common import SECTIONS, machine_info, write_results
+from experiments.benchmark.nldmpf import PAPER_S_PER_AGENT_STEP
 from experiments.benchmark.others import worker_loop
 
 ORDER = ("env", "nldmpf", "nldmpf-scale", "student", "vector", "scale", "compare", "sweep")
@@ -21,6 +23,9 @@ def section_names() -> list[str]:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    from flockenv.scenarios import SCENARIOS  # (here: the worker of the other simulators imports this module
+    from policies.registry import check_spec  # without flockenv's dependencies)
+
     parser = argparse.ArgumentParser(description="Speed benchmarks of the project, one section per component.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("section", choices=[*section_names(), "all"], help="what to benchmark")
@@ -30,7 +35,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 20, 100, 1000], help="swarm sizes N (env)")
     parser.add_argument("--steps", type=int, default=0,
                         help="timed steps per repeat (env; default: scaled with N, 20..300)")
-    parser.add_argument("--scenario", default="obstacles", help="scenario of the env section")
+    parser.add_argument("--scenario", default="obstacles", choices=sorted(SCENARIOS),
+                        help="scenario of the env, vector, scale and compare sections")
     parser.add_argument("--n-sqp", type=int, nargs="+", default=[1, 3, 10], help="N_SQP values (nldmpf)")
     parser.add_argument("--solver", default="both", choices=["exact", "original", "both"],
                         help="NLDMPF solver mode(s) (nldmpf)")
@@ -81,6 +87,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--nldmpf-workers must be >= 1, got {args.nldmpf_workers}")
     if min(args.nldmpf_sizes) < 1:
         parser.error(f"--nldmpf-sizes must be >= 1, got {args.nldmpf_sizes}")
+    if min(args.torch_threads) < 0:
+        parser.error(f"--torch-threads must be >= 0 (0: torch's default), got {args.torch_threads}")
+    if any(n not in PAPER_S_PER_AGENT_STEP for n in args.n_sqp):
+        parser.error(f"--n-sqp values must be N_SQP the paper timed, {sorted(PAPER_S_PER_AGENT_STEP)}, "
+                     f"got {args.n_sqp}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file, not a folder (of benchmark.json): choose another --out")
+    for spec in ([args.student] if args.student else []) + list(args.sweep_policies):
+        option = "--student" if spec == args.student else "--sweep-policies"
+        if option == "--student" and not spec.endswith((".npz", ".json")):
+            parser.error(f"--student takes a student's .npz (with its .json beside it), got {spec!r}")
+        try:
+            check_spec(spec)
+        except ValueError as err:
+            parser.error(f"{option}: {err}")
+    if args.python is not None and shutil.which(args.python) is None:
+        parser.error(f"--python {args.python}: no such interpreter")
     return args
 
 

@@ -24,12 +24,11 @@ def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "e
     """Run NLDMPF on the paper's obstacle scenario; per-step wall times and (optionally) captured NLPs."""
     import flockenv
     from policies import NLDMPF
+    from policies.rollout import run_episode
 
     policy = NLDMPF.from_paper("obstacles", n_sqp=n_sqp, solver=solver, startup=startup, qp_solver=qp_solver)
     env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="paper", max_steps=steps,
                                 **policy.env_kwargs)
-    obs, _ = env.reset(seed=0)
-    policy.reset(env)
     captured = []
 
     def record(k, probs, start, result):
@@ -37,16 +36,11 @@ def time_nldmpf(n_sqp: int, steps: int, capture_every: int = 0, solver: str = "e
             captured.append((probs, start))
 
     if capture_every:
-        policy.on_solve = record
-    times = []
-    while env.agents:
-        t0 = time.perf_counter()
-        actions = policy.act(obs)
-        times.append(time.perf_counter() - t0)
-        obs, *_ = env.step(actions)
+        policy.on_solve = record  # NLDMPF's per-solve hook
+    episode = run_episode(env, policy, seed=0, progress=False)
     n = env.scenario.n_agents
-    stats = policy.stats()
-    times = np.asarray(times)
+    stats = episode.policy_stats
+    times = episode.act_time_s  # wall time of each control step (the policy's act)
     transient = times[TRANSIENT]
     row = {"solver": solver, "qp_solver": qp_solver, "n_sqp": n_sqp, "steps": steps, "n_agents": n,
            "ms_per_agent_step": 1e3 * float(np.median(times)) / n,
@@ -187,20 +181,14 @@ def time_nldmpf_swarm(n: int, steps: int, qp_solver: str, seed: int = 0, workers
     """Wall time of each NLDMPF control step (all agents' SQPs) for ``n`` robots from a random start."""
     import flockenv
     from policies import NLDMPF
+    from policies.rollout import run_episode
 
     policy = NLDMPF.from_paper("obstacles", qp_solver=qp_solver, workers=workers)
     env = flockenv.parallel_env(scenario="obstacles", obs_mode="local", initial_states="random", max_steps=steps,
                                 **policy.env_kwargs, **scaled_swarm_options(n))
-    obs, _ = env.reset(seed=seed)
-    policy.reset(env)
-    times = []
-    while env.agents:
-        t0 = time.perf_counter()
-        actions = policy.act(obs)
-        times.append(time.perf_counter() - t0)
-        obs, *_ = env.step(actions)
-    times = 1e3 * np.asarray(times)
-    stats = policy.stats()
+    episode = run_episode(env, policy, seed=seed, progress=False)
+    times = 1e3 * episode.act_time_s
+    stats = episode.policy_stats
     budget = 1e3 * policy.dt
     row = {"n_agents": n, "qp_solver": qp_solver, "workers": workers, "steps": steps,
            "mean_ms_per_control_step": float(times.mean()),

@@ -36,7 +36,6 @@ The folder gets the samples of every episode (``data/KEY.npz``), the student of 
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import time
 from collections.abc import Callable
@@ -48,18 +47,21 @@ from typing import Any
 import numpy as np
 
 import flockenv
-from flockenv import metrics
 from flockenv._atomic import replaced_atomically, write_json, write_npz
 from flockenv.dynamics import Unicycle, make_dynamics
 from flockenv.observations import FlatLayout, observation_size
 from flockenv.scenarios import scaled_start_box
+from flockenv.validation import choice, integer, integers, mapping, optional_real, real
 from policies.nldmpf import backend_for
 from policies.registry import make_env, make_policy
+from policies.rollout import run_episode
 from policies.student import (
+    ACTIVATIONS,
     ObsStats,
     StudentSpec,
     actor_parameters,
     file_sha256,
+    load_student,
     make_student,
     read_student,
     save_student,
@@ -85,6 +87,10 @@ SAFETY_LOSSES = ("intrusion", "excess")
 every predicted close pass costs, also one the expert's input would not avoid) or :func:`intrusion_excess`
 (``excess``: only where the student's input is predicted less safe than the expert's: its label, which with
 ``target="plan2"`` is the mean of its plan's first two inputs)."""
+MAX_EPISODES = 10**6
+"""The most rounds and episodes per round a distillation takes (the settings of a round's episodes are listed)."""
+MAX_AGENTS = 10**6
+"""The largest swarm of a random episode (``agents``)."""
 EVAL_SEEDS_BELOW = 10_000
 """Training episodes use seeds from here on, so that compare's ``--seeds`` (0, 1, ...) are unseen starts."""
 
@@ -146,34 +152,45 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         flockenv.make_scenario(self.scenario)
+        self.nldmpf = mapping("nldmpf", self.nldmpf)
         backend_for("exact", self.nldmpf)
-        low, high = self.agents
-        if self.short_episodes < 0 or not (math.isfinite(self.short_duration) and self.short_duration > 0):
-            raise ValueError(f"short_episodes must be >= 0 and short_duration positive and finite, got "
-                             f"{self.short_episodes}, {self.short_duration}")
-        if not (2 <= low <= high) or self.rounds < 1 or self.episodes < 1:
-            raise ValueError(f"need 2 <= agents LOW <= HIGH, rounds >= 1 and episodes >= 1; got agents "
-                             f"{self.agents}, rounds {self.rounds}, episodes {self.episodes}")
-        if self.target not in TARGETS:
-            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        self.extra_scenario = mapping("extra_scenario", self.extra_scenario)
+        for name, minimum in (("rounds", 1), ("episodes", 1), ("short_episodes", 0)):
+            setattr(self, name, integer(name, getattr(self, name), minimum, MAX_EPISODES))
+        for name, minimum in (("gradient_steps", 1), ("batch_size", 1), ("safety_steps", 0), ("safety_horizon", 1),
+                              ("max_neighbours", 0), ("max_obstacles", 0), ("seed", 0), ("torch_threads", 1)):
+            setattr(self, name, integer(name, getattr(self, name), minimum))
+        if isinstance(self.agents, (str, bytes)) or not hasattr(self.agents, "__len__") or len(self.agents) != 2:
+            raise ValueError(f"agents must be a pair LOW, HIGH of swarm sizes, got {self.agents!r}")
+        low, high = (integer(f"agents {end}", n, 2, MAX_AGENTS) for end, n in zip(("LOW", "HIGH"), self.agents,
+                                                                                      strict=True))
+        if low > high:
+            raise ValueError(f"need 2 <= agents LOW <= HIGH, got agents {self.agents}")
+        self.agents = (low, high)
+        self.duration = optional_real("duration", self.duration, positive=True)
+        self.short_duration = real("short_duration", self.short_duration, positive=True)
+        self.target = choice("target", self.target, TARGETS)
+        self.safety_loss = choice("safety_loss", self.safety_loss, SAFETY_LOSSES)
+        self.activation = choice("activation", self.activation, ACTIVATIONS)
+        self.net_arch = integers("net_arch", self.net_arch, 1)
         for name in ("beta0", "beta_decay"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("min_separation", "obstacle_jitter"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
-        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"duration must be positive and finite, got {self.duration}")
-        if not 0.0 < self.validation < 0.5 or self.gradient_steps < 1 or self.batch_size < 1:
-            raise ValueError("validation must be in (0, 0.5), gradient_steps and batch_size >= 1")
-        if self.safety_loss not in SAFETY_LOSSES:
-            raise ValueError(f"safety_loss must be one of {SAFETY_LOSSES}, got {self.safety_loss!r}")
-        if self.safety_steps < 0 or self.safety_horizon < 1:
-            raise ValueError(f"safety_steps must be >= 0 and safety_horizon >= 1, got {self.safety_steps}, "
-                             f"{self.safety_horizon}")
-        for name in ("safety_weight", "safety_radius", "safety_learning_rate"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+            setattr(self, name, real(name, getattr(self, name), low=0.0, high=1.0))
+        for name in ("min_separation", "obstacle_jitter", "safety_weight", "safety_radius", "safety_learning_rate"):
+            setattr(self, name, real(name, getattr(self, name), nonnegative=True))
+        self.learning_rate = real("learning_rate", self.learning_rate, positive=True)
+        self.validation = real("validation", self.validation, low=0.0, high=0.5, open_low=True, open_high=True)
+        try:  # a network that can be built (its size)
+            StudentSpec(observation_size(self.max_neighbours, self.max_obstacles), net_arch=self.net_arch,
+                        activation=self.activation)
+        except ValueError as err:
+            raise ValueError(f"max_neighbours={self.max_neighbours}, max_obstacles={self.max_obstacles}: {err}"
+                             ) from None
+        try:  # every field of a Scenario, checked now (not in the first episode)
+            flockenv.make_scenario(self.scenario, **self.extra_scenario)
+        except TypeError as err:
+            raise ValueError(f"extra_scenario: {err}") from None
+        base = flockenv.make_scenario(self.scenario)  # the smallest random start box holds the swarm apart
+        flockenv.make_scenario(self.scenario, **scaled_start_box(base, low), min_separation=self.min_separation)
 
     def beta(self, round_: int) -> float:
         """The probability that a robot applies the expert's input in round ``round_`` (1 in round 0)."""
@@ -210,47 +227,70 @@ class DistillConfig:
 # ---------------------------------------------------------------------- expert episodes
 
 
+class LabelledMixture:
+    """The policy that flies a distillation episode (for :func:`policies.rollout.run_episode`): the expert (an
+    :class:`policies.NLDMPF`) labels every robot-step, recording the robot's flat observation
+    (:meth:`flockenv.env.FlockingEnv.flat_observations`), the expert's input and its plan's second input; each
+    robot applies the label with probability ``beta`` and the student's input otherwise (one draw per robot and
+    step, from a generator seeded ``[seed, 1]``; without a student every robot applies the label). It has no
+    ``act_batch``, so the expert reads the env's per-agent observations, as in closed loop."""
+
+    def __init__(self, expert: Any, student: Any | None, beta: float, seed: int, max_neighbours: int,
+                 max_obstacles: int) -> None:
+        self.expert, self.student, self.beta = expert, student, beta
+        self.name = expert.name
+        self.layout = (max_neighbours, max_obstacles)
+        self.rng = np.random.default_rng([seed, 1])
+        self.rows: dict[str, list[np.ndarray]] = {"obs": [], "action": [], "plan1": []}
+        self.env: Any = None
+
+    def reset(self, env: Any) -> None:
+        self.env = env
+        self.expert.reset(env)
+
+    def act(self, observations: dict[str, Any]) -> dict[str, np.ndarray]:
+        flat = self.env.flat_observations(*self.layout)
+        labels = self.expert.act(observations)
+        agents = list(observations)
+        x = np.stack([flat[a] for a in agents])
+        u = np.stack([labels[a] for a in agents])
+        self.rows["obs"].append(x)
+        self.rows["action"].append(u)
+        self.rows["plan1"].append(self.expert.plans_of(agents)[:, 1])
+        applied = u
+        if self.student is not None:
+            mine = self.rng.random(len(agents)) >= self.beta
+            applied = np.where(mine[:, None], self.student.act_batch(x), u)
+        return dict(zip(agents, applied, strict=True))
+
+    def stats(self) -> dict[str, Any]:
+        return self.expert.stats()
+
+    def samples(self) -> dict[str, np.ndarray]:
+        """The recorded samples as float32 arrays: ``obs`` (S, D), ``action`` (S, m), ``plan1`` (S, m)."""
+        return {name: np.concatenate(rows).astype(np.float32) for name, rows in self.rows.items()}
+
+
 def expert_episode(scenario: str, initial_states: str, seed: int, scenario_options: dict[str, Any], beta: float,
                    student_sha256: str | None, max_neighbours: int, max_obstacles: int, data_dir: str,
                    key: str, nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
-    """One episode of a round: NLDMPF labels every robot-step; each robot applies the label with probability
-    ``beta``, the student's input (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs``
-    (S, D) float32 flat observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input
-    of its plan) and returns the sample count, the episode's metrics and collision counts."""
-    from policies.student import load_student
-
+    """One episode of a round (:class:`LabelledMixture` over :func:`policies.rollout.run_episode`): NLDMPF labels
+    every robot-step; each robot applies the label with probability ``beta``, the student's input
+    (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs`` (S, D) float32 flat
+    observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input of its plan) and returns
+    the sample count, the episode's metrics and collision counts."""
     start = time.perf_counter()
     expert = make_policy("nldmpf", scenario, nldmpf)
     env = make_env(expert, scenario, initial_states=initial_states, **scenario_options)
     student = None
     if student_sha256 is not None and beta < 1.0:
         student = load_student(Path(data_dir) / "students" / f"{student_sha256}.npz")
-    rng = np.random.default_rng([seed, 1])
-    observations, _ = env.reset(seed=seed)
-    expert.reset(env)
-    obs_rows, action_rows, plan_rows = [], [], []
-    while env.agents:
-        flat = env.flat_observations(max_neighbours, max_obstacles)
-        labels = expert.act(observations)
-        agents = list(observations)
-        x = np.stack([flat[a] for a in agents])
-        u = np.stack([labels[a] for a in agents])
-        obs_rows.append(x)
-        action_rows.append(u)
-        plan_rows.append(expert.plans_of(agents)[:, 1])
-        applied = u
-        if student is not None:
-            mine = rng.random(len(agents)) >= beta
-            applied = np.where(mine[:, None], student.act_batch(x), u)
-        observations, *_ = env.step(dict(zip(agents, applied, strict=True)))
-    write_npz(Path(data_dir) / f"{key}.npz", obs=np.concatenate(obs_rows).astype(np.float32),
-              action=np.concatenate(action_rows).astype(np.float32), plan1=np.concatenate(plan_rows).astype(np.float32))
-    t, states, _ = env.trajectory()
-    summary = env.episode_summary().as_dict()
-    summary.update(metrics.collision_counts(t, states, env.scenario.obstacle_array))
-    return {"samples": int(sum(len(x) for x in obs_rows)), "n_agents": env.scenario.n_agents,
-            "summary": summary, "qp_failures": int(expert.stats()["qp_failures"]),
-            "wall_time_s": time.perf_counter() - start}
+    mixture = LabelledMixture(expert, student, beta, seed, max_neighbours, max_obstacles)
+    record = run_episode(env, mixture, seed=seed, progress=False)
+    samples = mixture.samples()
+    write_npz(Path(data_dir) / f"{key}.npz", **samples)
+    return {"samples": len(samples["obs"]), "n_agents": env.scenario.n_agents, "summary": record.summary,
+            "qp_failures": int(record.policy_stats["qp_failures"]), "wall_time_s": time.perf_counter() - start}
 
 
 # ---------------------------------------------------------------------- training
@@ -270,26 +310,26 @@ def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, 
                         horizon: int) -> Any:
     """How far a robot's input is predicted to bring its neighbours inside ``radius``: for flat observations
     ``obs`` (B, D) (raw, not normalised) and inputs ``u`` (B, 2) (torch tensors), ``sum_{k=1..H} sum_j mask_j
-    relu(radius - |p_j(k) - q(k)|)^2`` (B,), where q(k) follows ``horizon`` forward-Euler steps of eq. 30 from
-    the robot's own (v, omega) under ``u`` held and saturated to ``model.u_max`` (its gradient passed straight
-    through the saturation), and each sensed neighbour j moves on at its sensed velocity, all in the robot's
-    body frame at k = 0 (the flat observation's, :func:`flockenv.observations.flat_observations`)."""
+    relu(radius - |p_j(k) - q(k)|)^2`` (B,), where q(k) follows ``horizon`` forward-Euler steps of eq. 30
+    (:meth:`flockenv.dynamics.Unicycle.next_components`) from the robot's own (v, omega) under ``u`` held and
+    saturated to ``model.u_max`` (its gradient passed straight through the saturation), and each sensed neighbour
+    j moves on at its sensed velocity, all in the robot's body frame at k = 0 (the flat observation's, read
+    through :class:`flockenv.observations.FlatLayout`)."""
     import torch
 
     high = torch.tensor(model.u_max, dtype=u.dtype, device=u.device)
     u = u - (u - torch.maximum(torch.minimum(u, high), -high)).detach()
     layout = FlatLayout(max_neighbours, 0)  # (the own and neighbour parts do not depend on K_o)
-    v, omega = obs[:, 0], obs[:, 1]  # the own body features: (v, omega)
+    own = obs[:, layout.OWN]  # the unicycle's body features (v, omega)
     nb = layout.neighbour_rows(obs)
     p, mask = nb[..., layout.NB_POSITION], nb[..., layout.NB_MASK]
+    v = own[:, 0]
     nb_velocity = nb[..., layout.NB_VELOCITY] + torch.stack([v, torch.zeros_like(v)], dim=-1)[:, None]  # own + rel.
-    qx, qy, psi = torch.zeros_like(v), torch.zeros_like(v), torch.zeros_like(v)
+    x = torch.cat([obs.new_zeros((len(obs), 3)), own], dim=-1)  # (qx, qy, psi, v, omega), body frame at k = 0
     total = torch.zeros_like(v)
     for k in range(1, horizon + 1):
-        qx, qy = qx + model.dt * torch.cos(psi) * v, qy + model.dt * torch.sin(psi) * v  # eq. 30
-        psi, v, omega = (psi + model.dt * omega, v + model.dt * u[:, 0] / model.mass,
-                         omega + model.dt * u[:, 1] / model.inertia)
-        rel = p + nb_velocity * (k * model.dt) - torch.stack([qx, qy], dim=-1)[:, None]
+        x = torch.stack(model.next_components(x, u), dim=-1)  # eq. 30
+        rel = p + nb_velocity * (k * model.dt) - x[:, None, 0:2]
         dist = torch.sqrt(torch.sum(rel**2, dim=-1) + 1e-12)
         total = total + torch.sum(mask * torch.relu(radius - dist) ** 2, dim=-1)
     return total

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -32,10 +33,10 @@ from flockenv import settings
 from flockenv._atomic import register, replaced_atomically, write_json
 from flockenv.metrics import SUMMARY_FIELDS
 from flockenv.rewards import RewardConfig
-from flockenv.validation import integer, real
+from flockenv.validation import boolean, choice, integer, integers, mapping, real
 from flockenv.vector import BatchedFlockingEnv
 from policies.rollout import run_episode
-from policies.student import ACTOR_PREFIXES, actor_parameters
+from policies.student import ACTOR_PREFIXES, MAX_LOG_STD, actor_parameters
 
 ALGOS = ("ppo", "sac")
 STUDENT_STATS_COUNT = 1e12
@@ -117,41 +118,58 @@ class TrainConfig:
     ``init_student``, a fresh critic's first advantages would otherwise undo the student."""
 
     def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-        if self.initial_states not in ("random", "paper"):
-            raise ValueError(f"initial_states must be 'random' or 'paper', got {self.initial_states!r}")
-        if self.total_timesteps < 1 or self.n_envs < 1:
-            raise ValueError("total_timesteps and n_envs must be >= 1")
-        if self.lr_schedule not in ("constant", "linear"):
-            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
-        if not 0.0 < self.curriculum_fraction < 1.0:
-            raise ValueError(f"curriculum_fraction must be in (0, 1), got {self.curriculum_fraction}")
-        if self.critic_warmup < 0 or (self.critic_warmup and self.algo != "ppo"):
-            raise ValueError(f"critic_warmup must be >= 0 and needs algo 'ppo', got {self.critic_warmup}")
+        choice("scenario", self.scenario, tuple(flockenv.SCENARIOS))
+        choice("algo", self.algo, ALGOS)
+        choice("initial_states", self.initial_states, ("random", "paper"))
+        choice("lr_schedule", self.lr_schedule, ("constant", "linear"))
         for name, minimum in (("total_timesteps", 1), ("n_envs", 1), ("seed", 0), ("n_steps", 1), ("batch_size", 1),
                               ("n_epochs", 1), ("buffer_size", 1), ("learning_starts", 0), ("gradient_steps", 1),
                               ("eval_freq", 0), ("eval_episodes", 1), ("checkpoint_freq", 0),
-                              ("final_eval_episodes", 0), ("torch_threads", 1), ("critic_warmup", 0)):
+                              ("final_eval_episodes", 0), ("torch_threads", 1), ("critic_warmup", 0), ("verbose", 0),
+                              ("max_neighbours", 0), ("max_obstacles", 0)):
             setattr(self, name, integer(name, getattr(self, name), minimum))
         for name in ("n_agents", "episode_steps"):
             if getattr(self, name) is not None:
                 setattr(self, name, integer(name, getattr(self, name), 1))
-        real("learning_rate", self.learning_rate, positive=True)
-        real("gamma", self.gamma, low=0.0, high=1.0, open_low=True)
-        real("gae_lambda", self.gae_lambda, low=0.0, high=1.0)
-        real("clip_range", self.clip_range, positive=True)
-        real("ent_coef", self.ent_coef, nonnegative=True)
-        real("log_std_init", self.log_std_init)
-        if isinstance(self.net_arch, (str, bytes)) or not self.net_arch:
-            raise ValueError(f"net_arch must be one or more layer widths >= 1, got {self.net_arch!r}")
-        self.net_arch = [integer("net_arch", w, 1) for w in self.net_arch]
-        for n in self.curriculum_agents:
-            integer("curriculum_agents", n, 1)
+        for name in ("normalize_obs", "normalize_reward", "curriculum", "tensorboard", "progress"):
+            setattr(self, name, boolean(name, getattr(self, name)))
+        self.scenario_options = mapping("scenario_options", self.scenario_options)
+        self.reward = mapping("reward", self.reward)
+        if isinstance(self.init_student, os.PathLike):
+            self.init_student = os.fspath(self.init_student)
+        for name in ("name", "init_student"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, str) and value):
+                raise ValueError(f"{name} must be None or a non-empty string, got {value!r}")
+        if self.critic_warmup and self.algo != "ppo":
+            raise ValueError(f"critic_warmup needs algo 'ppo', got critic_warmup={self.critic_warmup} with "
+                             f"algo {self.algo!r}")
+        self.curriculum_fraction = real("curriculum_fraction", self.curriculum_fraction, low=0.0, high=1.0,
+                                        open_low=True, open_high=True)
+        self.learning_rate = real("learning_rate", self.learning_rate, positive=True)
+        self.gamma = real("gamma", self.gamma, low=0.0, high=1.0, open_low=True)
+        self.gae_lambda = real("gae_lambda", self.gae_lambda, low=0.0, high=1.0)
+        self.clip_range = real("clip_range", self.clip_range, positive=True)
+        self.ent_coef = real("ent_coef", self.ent_coef, nonnegative=True)
+        self.log_std_init = real("log_std_init", self.log_std_init, low=-MAX_LOG_STD, high=MAX_LOG_STD)
+        self.net_arch = list(integers("net_arch", self.net_arch, 1))
+        if isinstance(self.curriculum_agents, (str, bytes, dict)) or not hasattr(self.curriculum_agents, "__len__"):
+            raise ValueError(f"curriculum_agents must be a list of swarm sizes, got {self.curriculum_agents!r}")
+        self.curriculum_agents = [integer("curriculum_agents", n, 1) for n in self.curriculum_agents]
+        names = {f.name for f in fields(flockenv.Scenario)}
+        scenario_fields = {k: v for k, v in self.scenario_options.items() if k in names}
+        try:  # the scenario's fields among the options (the others are the env's), named by the option
+            flockenv.make_scenario(self.scenario, **scenario_fields)
+        except ValueError as err:
+            raise ValueError(f"scenario_options: {err}") from None
+        try:  # unknown names, named by their field
+            RewardConfig(**self.reward)
+        except TypeError as err:
+            raise ValueError(f"reward: {err} (the weights: {[f.name for f in fields(RewardConfig)]})") from None
         try:  # the env's settings (scenario_options, reward, dt, n_agents, ...), checked now
             settings.make_settings(**self.env_kwargs())
-        except TypeError as err:  # an unknown scenario option or reward weight
-            raise ValueError(str(err)) from None
+        except TypeError as err:  # an unknown option: one of scenario_options (the others are this class's fields)
+            raise ValueError(f"scenario_options: {err}") from None
         if self.init_student is not None:
             self.net_arch = list(self.student()[1].net_arch)  # checked now, before any training; its shape
 
@@ -164,7 +182,10 @@ class TrainConfig:
 
         if self.algo != "ppo" or not self.normalize_obs:
             raise ValueError("init_student starts PPO from a student: needs algo 'ppo' and normalize_obs")
-        student = read_student(self.init_student)
+        try:
+            student = read_student(self.init_student)
+        except FileNotFoundError as err:
+            raise ValueError(f"init_student: {err}") from None
         layout = student[3].get("env_kwargs", {})
         mine = {"max_neighbours": self.max_neighbours, "max_obstacles": self.max_obstacles, "dynamics": self.dynamics}
         if any(layout.get(k) != v for k, v in mine.items()):

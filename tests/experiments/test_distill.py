@@ -57,6 +57,27 @@ def test_config_is_checked_before_any_episode(capsys):
             distill.DistillConfig(**bad)
 
 
+def test_ship_writes_only_into_a_source_checkout_over_shipped_students(tmp_path):
+    checkout = tmp_path / "repo"
+    (checkout / ".git").mkdir(parents=True)
+    data = checkout / "policies" / "data"
+    data.mkdir(parents=True)
+    assert distill.ship_target("obstacles", data) == data.resolve() / "distilled_obstacles"
+    (data / "distilled_obstacles.json").write_text(json.dumps({"format": 1, "name": distill.SHIPPED_NAME}))
+    assert distill.ship_target("obstacles", data).name == "distilled_obstacles"  # the project's own: replaced
+    (data / "distilled_obstacles.json").write_text(json.dumps({"format": 1, "name": "someone else's"}))
+    (data / "distilled_free_flocking.npz").write_bytes(b"")  # weights without their JSON
+    for scenario in ("obstacles", "free_flocking"):
+        with pytest.raises(ValueError, match="not a shipped student"):
+            distill.ship_target(scenario, data)
+    installed = checkout / "lib" / "site-packages" / "policies" / "data"
+    installed.mkdir(parents=True)
+    for folder in (installed, tmp_path / "unpacked" / "policies" / "data"):  # an install; no git work tree
+        folder.mkdir(parents=True, exist_ok=True)
+        with pytest.raises(ValueError, match="source checkout"):
+            distill.ship_target("obstacles", folder)
+
+
 def test_predicted_intrusion_by_hand_and_against_eq30():
     import torch
 

@@ -61,7 +61,9 @@ def test_b_swarms_are_b_single_swarm_cores(case, block_rows):
             assert big.swarm_metrics()[b] == core.swarm_metrics()[0]
             assert big.summaries(np.array([b]))[0] == core.summaries(np.zeros(1, dtype=np.int64))[0]
             terminated, truncated = big.episode_ends()
-            assert (bool(terminated[b]), bool(truncated[b])) == core.episode_end()
+            one = core.episode_ends()  # a single swarm's scalar path gives the same
+            assert (terminated[b], truncated[b]) == (one[0][0], one[1][0])
+            assert big.info_rows(saturated, big.reward_terms)[r] == core.info_rows(saturated[r], core.reward_terms)
 
 
 def test_partial_reset_keeps_the_other_swarms():

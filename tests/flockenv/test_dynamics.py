@@ -135,3 +135,21 @@ def test_make_dynamics_and_validation():
         Unicycle(inertia=-1.0)
     with pytest.raises(ValueError, match="u_max"):
         Unicycle(u_max=(1.0, 0.0))
+
+
+def test_unicycle_next_components_are_eq30_in_numpy_and_torch():
+    torch = pytest.importorskip("torch")
+    model = Unicycle(dt=0.3, mass=1.3, inertia=0.27)
+    rng = np.random.default_rng(7)
+    x, u = rng.normal(0.0, 3.0, (4, 6, 5)), rng.uniform(-1.0, 1.0, (4, 6, 2))
+    want = model.step(x, u)
+    np.testing.assert_array_equal(np.stack(model.next_components(x, u), axis=-1), want)  # step's own arithmetic
+    rows = model.step_rows(x.reshape(-1, 5), u.reshape(-1, 2))  # the compiled twin, written apart
+    np.testing.assert_array_equal(want, rows.reshape(x.shape))
+    for dtype, tol in ((torch.float64, 1e-15), (torch.float32, 1e-6)):
+        xt = torch.tensor(x, dtype=dtype, requires_grad=True)
+        got = torch.stack(model.next_components(xt, torch.tensor(u, dtype=dtype)), dim=-1)
+        assert got.dtype == dtype
+        np.testing.assert_allclose(got.detach().numpy(), want, rtol=tol, atol=tol * 10)
+        got[..., 0].sum().backward()  # d qx+ / d psi = -T sin(psi) v (the Jacobian's entry)
+        np.testing.assert_allclose(xt.grad[..., 2].numpy(), model.jacobians(x, u)[0][..., 0, 2], rtol=tol, atol=tol)

@@ -219,7 +219,9 @@ def test_truncation_at_max_steps_with_episode_summary():
     assert env.agents == []
     summary = {key[len("summary_"):]: infos["robot_5"][key] for key in SUMMARY_INFO_KEYS}
     assert {"d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final"} == set(summary)
-    assert summary == {k: v for k, v in env.episode_summary().as_dict().items() if k != "transient_skip"}
+    whole = env.episode_summary().as_dict()
+    assert summary == {k: v for k, v in whole.items() if k not in ("transient_skip", "collisions", "obstacle_entries")}
+    assert whole["collisions"] == whole["obstacle_entries"] == 0
     t, states, actions = env.trajectory()
     np.testing.assert_allclose(t, [0.0, 0.3, 0.6, 0.9])
     assert states.shape == (4, 20, 5) and actions.shape == (3, 20, 2)

@@ -97,8 +97,9 @@ def test_online_summary_equals_the_trajectory_summary(scenario):
     assert online.keys() == offline.keys()
     for key, value in offline.items():
         assert online[key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
-        if key != "transient_skip":
+        if key in metrics.SUMMARY_FIELDS:
             assert infos["robot_0"][f"summary_{key}"] == online[key]
+    assert online["collisions"] > 0  # random starts 2 m apart collide at random inputs: the counts are exercised
     # without the log: the same summary, and trajectory() says why it cannot answer
     lean = flockenv.parallel_env(scenario=scenario, initial_states="random", max_steps=60, record_trajectory=False)
     lean.reset(seed=2)

@@ -168,8 +168,8 @@ def test_reward_table_matches_the_numpy_formulas():
     eps, sigma = 0.1, lambda r: (np.sqrt(1 + 0.1**2 * r**2) - 1) / 0.1  # noqa: E731 - eq. 8
     w = RewardConfig(collision_radius=3.0)
     weights = np.array([getattr(w, name) for name in TERM_NAMES])
-    graph = kernels.Graph(pair_i, pair_j, pair_dist, degree)
-    step = kernels.StepOutcome(own, u, q, look, tdist, prev, bdist)
+    graph = (pair_i, pair_j, pair_dist, degree)
+    step = (own, u, q, look, tdist, prev, bdist)
     config = kernels.RewardWeights(weights, INPUT_WEIGHTS, 3.0, True, eps, sigma(7.0), sigma(4.2), 8.0)
     table, collided = kernels.reward_table(*graph, *step, *config)
     denom = np.maximum(degree, 1)

@@ -174,7 +174,9 @@ def test_episode_summary_by_hand():
     assert s.t_o == 0.0  # near at a single sample
     assert s.rms_input == pytest.approx(math.sqrt(12.5))  # robot 0: (25 + 0) / 2 = 12.5; robot 1: 0
     assert s.J_q_final == pytest.approx(0.25)  # (6.5 - 7)^2
-    assert set(s.as_dict()) == {"d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "transient_skip"}
+    assert s.collisions == s.obstacle_entries == 0  # 6 m apart, 12 m from the obstacle's centre
+    assert set(s.as_dict()) == {"d_a_final", "min_d_a", "min_d_o", "t_o", "rms_input", "J_q_final", "transient_skip",
+                                "collisions", "obstacle_entries"}
     with pytest.raises(ValueError):
         metrics.episode_summary(t[:2], states, actions, d=7.0, r_c=8.4, obstacles=obst, r_beta=8.4)
     # all samples inside the transient: min over no sample is inf (like d_a without edges), never NaN
@@ -228,3 +230,24 @@ def test_collision_counts_by_hand(monkeypatch):
                                                                                "obstacle_entries": 0}
     monkeypatch.setattr(metrics, "SERIES_DENSE_MAX_AGENTS", 0)  # the kd-tree path of large swarms
     assert metrics.collision_counts(t, states, obstacles, 1.0, 5.0) == expected
+
+
+@pytest.mark.parametrize("n_swarms", [1, 2])  # the scalar path of one swarm and the array path of several
+def test_running_summary_counts_collisions_as_collision_counts_does(n_swarms):
+    """The hand case above, sample by sample through the env's online statistics: the same 3 collisions and
+    1 obstacle entry, in every swarm."""
+    gaps, x2 = [0.5, 0.4, 0.6, 0.6, 0.6], [30.0, 30.0, 30.0, 21.0, 25.0]
+    stats = metrics.RunningSummary(n_swarms, 3, dt=2.0, transient_skip=5.0, r_beta=8.4, safety_radius=1.0)
+    stats.reset()
+    for k in range(5):
+        q = np.array([[0.0, 0.0], [gaps[k], 0.0], [x2[k], 0.0]])
+        beta_dist = np.hypot(*(q - (20.0, 0.0)).T)[:, None] - 2.0  # eq. 21: |q - y| - R
+        pair_i = np.concatenate([np.array([0, 1]) + 3 * b for b in range(n_swarms)])
+        pair_j = np.concatenate([np.array([1, 0]) + 3 * b for b in range(n_swarms)])
+        pair_dist = np.full(2 * n_swarms, gaps[k])
+        stats.add_sample(slice(None), np.full(n_swarms, k), np.full(n_swarms, gaps[k]),
+                         np.tile(beta_dist, (n_swarms, 1)), (pair_i, pair_j, pair_dist))
+    assert stats.collisions.tolist() == [3] * n_swarms
+    assert stats.obstacle_entries.tolist() == [1] * n_swarms
+    summary = stats.summaries(np.arange(n_swarms), np.full(n_swarms, 4), np.zeros(n_swarms))[0]
+    assert (summary.collisions, summary.obstacle_entries) == (3, 1)

@@ -89,7 +89,7 @@ def test_noisy_observations_match_a_reference_from_the_same_draws(obs_mode):
 
 def test_flat_layout_is_where_the_kernel_writes():
     import flockenv
-    from flockenv.observations import FlatLayout, observation_size
+    from flockenv.observations import OBSTACLE_FEATURES, FlatLayout, observation_size
 
     env = flockenv.parallel_env(scenario="obstacles", n_agents=8, initial_states="random", max_neighbours=3,
                                 max_obstacles=2)
@@ -102,5 +102,9 @@ def test_flat_layout_is_where_the_kernel_writes():
     cols = env.unwrapped._core.neighbours().degree
     np.testing.assert_array_equal(nb[..., layout.NB_MASK].sum(axis=1), np.minimum(cols, 3))  # one mask per neighbour
     np.testing.assert_array_equal(x[:, layout.OWN], env.states[:, 3:5].astype(np.float32))  # (v, omega)
-    assert set(np.unique(x[:, layout.obstacles][:, 3::4])) <= {0.0, 1.0}  # the beta-agents' masks
-    assert x[0, layout.target][3] == 1.0  # the target's mask (the obstacle scenario has one)
+    obstacle_rows = x[:, layout.obstacles].reshape(8, 2, OBSTACLE_FEATURES)
+    assert set(np.unique(obstacle_rows[..., layout.OB_MASK])) <= {0.0, 1.0}  # the beta-agents' masks
+    assert (x[:, layout.target][:, layout.TG_MASK] == 1.0).all()  # the target's mask (the obstacle scenario has one)
+    q, target = env.states[:, :2], env.scenario.target_array
+    np.testing.assert_allclose(x[:, layout.target][:, layout.TG_DISTANCE],
+                               np.linalg.norm(target - q, axis=1) / 100.0, rtol=1e-6)

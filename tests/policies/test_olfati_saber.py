@@ -101,7 +101,7 @@ def test_phi_beta_hand_values():
 
 
 def test_from_paper_matches_json():
-    raw = json.loads(resources.files("flockenv").joinpath("data/controller_configs.json").read_text())
+    raw = json.loads(resources.files("policies").joinpath("data", "controller_configs.json").read_text())
     raw = raw["olfati_saber_obstacle"]
     cfg = OlfatiSaberConfig.from_paper()
     assert (cfg.c1_alpha, cfg.c2_alpha, cfg.c1_beta, cfg.c2_beta, cfg.c1_gamma, cfg.c2_gamma) == (

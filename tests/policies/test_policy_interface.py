@@ -7,8 +7,9 @@ import pytest
 
 import flockenv
 from policies import NLDMPF, OlfatiSaber
-from policies.learned import RandomPolicy, ZeroPolicy, pretrained
+from policies.learned import RandomPolicy, ZeroPolicy
 from policies.rollout import run_episode
+from policies.student import pretrained
 
 POLICIES = {
     "nldmpf": (lambda: NLDMPF.from_paper("obstacles"), {}),

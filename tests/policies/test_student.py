@@ -1,6 +1,10 @@
 """policies.student: the distilled student's files (plain weights and JSON, no pickle) and how it plays."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,7 +66,7 @@ def test_compare_plays_a_student_and_keeps_its_files_in_the_output_folder(tmp_pa
     assert (out / "trajectory__escape_me.npz").exists() and not (tmp_path / "escape").exists()
 
 
-def test_compare_names_two_copies_of_one_policy_apart(tmp_path):
+def test_compare_names_two_copies_of_one_policy_apart(tmp_path, capsys):
     _, _, path = saved_student(tmp_path)
     assert compare.split_spec(f"early={path}") == ("early", str(path))
     assert compare.split_spec("runs/a=b/model.zip") == (None, "runs/a=b/model.zip")  # a path stays a path
@@ -73,15 +77,17 @@ def test_compare_names_two_copies_of_one_policy_apart(tmp_path):
     assert {r["policy"] for r in rows} == {"early", "late"}
     (tmp_path / "other").mkdir()
     _, _, other = saved_student(tmp_path / "other")  # another run's student of the same name
-    with pytest.raises(ValueError, match=r"\['student'\] appear more than once"):
+    with pytest.raises(SystemExit):  # before the folder is claimed
         compare.main(["--policies", str(path), str(other), *base, "--out", str(tmp_path / "twice")])
+    assert "['student'] appear more than once" in capsys.readouterr().err
+    assert not (tmp_path / "twice").exists()
 
 
 def test_the_shipped_students_meet_their_targets_from_the_paper_starts():
     """The README's rows of ``distilled`` against issue 15's targets from the paper's starts (measured:
     obstacles 5.78 / 4.60 / 88.2 s, free flocking J_q,final 0.001); each run takes a few seconds."""
-    from policies.learned import PRETRAINED, pretrained
     from policies.rollout import run_episode
+    from policies.student import PRETRAINED, pretrained
 
     assert PRETRAINED == ("obstacles", "free_flocking")
     for scenario in PRETRAINED:
@@ -102,7 +108,7 @@ def test_the_shipped_students_meet_their_targets_from_the_paper_starts():
 
 def test_a_student_refuses_an_env_it_was_not_trained_for():
     import flockenv
-    from policies.learned import pretrained
+    from policies.student import pretrained
 
     student = pretrained("free_flocking")
     base = {"scenario": "free_flocking", **student.env_kwargs}
@@ -151,3 +157,60 @@ def test_a_damaged_student_file_names_the_file_and_what_is_wrong(tmp_path):
     for path, message in cases:
         with pytest.raises(ValueError, match=message):
             load_student(path)
+
+
+def test_pretrained_moved_to_policies_student_with_deprecated_aliases_in_learned():
+    import subprocess
+    import sys
+
+    from policies import learned, student
+
+    for name in ("pretrained", "PRETRAINED"):
+        with pytest.warns(DeprecationWarning, match=f"policies.student.{name}"):
+            assert getattr(learned, name) is getattr(student, name)
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        learned.nothing  # noqa: B018
+    # no import circle: each module imports first in a fresh interpreter, without the other importing it back
+    for module in ("policies.learned", "policies.student"):
+        code = f"import sys, {module}; print('policies.student' in sys.modules)"
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        assert out.strip() == ("True" if module == "policies.student" else "False")
+
+
+@pytest.mark.parametrize("scenario", ["obstacles", "free_flocking"])
+def test_numpy_actor_plays_the_shipped_students_as_torch_does(scenario):
+    """The numpy backend (no torch) against SB3's policy on the same rows: float32 rounding apart, the same inputs."""
+    import flockenv
+    from policies.student import pretrained
+
+    by_torch, by_numpy = pretrained(scenario, backend="torch"), pretrained(scenario, backend="numpy")
+    env = flockenv.parallel_env(scenario=scenario, **by_torch.env_kwargs)
+    env.reset(seed=0)
+    for policy in (by_torch, by_numpy):
+        policy.reset(env)
+    rows = np.random.default_rng(0).normal(0.0, 3.0, (500, by_torch.obs_shape[0])).astype(np.float32)
+    for observations in (rows, env.observation_columns()):
+        np.testing.assert_allclose(by_numpy.act_batch(observations), by_torch.act_batch(observations), atol=1e-5)
+    assert type(by_numpy.sb3_model).__name__ == "NumpyActor"
+
+
+def test_a_student_runs_without_torch(tmp_path):
+    """With torch and stable-baselines3 not importable, "auto" plays the shipped student with numpy, through the
+    registry, for a whole (short) episode."""
+    script = (
+        "import sys\n"
+        "sys.modules['torch'] = None; sys.modules['stable_baselines3'] = None\n"  # import torch -> ImportError
+        "import importlib.util\n"
+        "importlib.util.find_spec = (lambda f: lambda name, *a: None if name in ('torch', 'stable_baselines3')"
+        " else f(name, *a))(importlib.util.find_spec)\n"
+        "from policies.registry import make_env, make_policy\n"
+        "from policies.rollout import run_episode\n"
+        "policy = make_policy('distilled', 'obstacles')\n"
+        "record = run_episode(make_env(policy, 'obstacles', duration=3.0), policy, seed=0, progress=False)\n"
+        "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
+        "print(type(policy.sb3_model).__name__, len(record.t))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[2])})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["NumpyActor", "11"]
