@@ -21,13 +21,16 @@ COMMANDS = {
     "benchmark": ("experiments.benchmark.cli", "speed benchmarks, one section per component"),
 }
 """Subcommand -> (module with ``main(argv)``, one line of help). A module is imported only when its command runs."""
+ALIASES = {"train": "train-rl"}
+"""Other names of a subcommand."""
 
 
 def usage() -> str:
     width = max(map(len, COMMANDS))
     lines = [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
-    return ("usage: flockenv COMMAND [options]   (flockenv COMMAND --help: the command's options)\n\n"
-            "commands:\n" + "\n".join(lines))
+    aliases = ", ".join(f"{alias} = {name}" for alias, name in ALIASES.items())
+    return ("usage: flockenv COMMAND [options]   (flockenv COMMAND --help: the command's options; "
+            "flockenv --version)\n\ncommands:\n" + "\n".join(lines) + f"\n\naliases: {aliases}")
 
 
 def main(argv: list[str] | None = None) -> Any:
@@ -36,7 +39,15 @@ def main(argv: list[str] | None = None) -> Any:
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())
         return None
-    name, rest = argv[0], argv[1:]
+    if argv[0] in ("-V", "--version"):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            print(f"flockenv {version('flockenv')}")
+        except PackageNotFoundError:  # run from a source tree that was never installed
+            print("flockenv (not installed)")
+        return None
+    name, rest = ALIASES.get(argv[0], argv[0]), argv[1:]
     if name not in COMMANDS:
         import difflib
 

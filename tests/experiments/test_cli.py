@@ -47,3 +47,12 @@ def test_python_dash_m_runs_it():
     done = subprocess.run([sys.executable, "-m", "experiments.cli", "--help"], capture_output=True, text=True,
                           check=True)
     assert "compare" in done.stdout
+
+
+def test_version_and_the_train_alias(capsys):
+    cli.main(["--version"])
+    assert capsys.readouterr().out.startswith("flockenv ")
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["train", "--help"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.startswith("usage: flockenv train-rl")
