@@ -187,7 +187,7 @@ def float_dtype(dtype: Any) -> np.dtype:
     """``dtype`` ("float32", "float64" or the numpy types) as a numpy dtype; ``ValueError`` otherwise."""
     try:
         resolved = np.dtype(dtype) if isinstance(dtype, (str, type, np.dtype)) else None
-    except TypeError:
+    except (TypeError, ValueError, SyntaxError):  # numpy parses a string as a format ("0" -> SyntaxError)
         resolved = None
     if resolved is None or resolved.name not in DTYPES:
         raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")

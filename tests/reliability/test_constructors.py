@@ -22,6 +22,7 @@ the property itself: 987 cases.
 from __future__ import annotations
 
 import math
+import os
 import string
 import subprocess
 import sys
@@ -57,7 +58,10 @@ from tests.reliability.fields import (
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 SETTINGS = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow, HealthCheck.filter_too_much,
-                                                        HealthCheck.data_too_large]}
+                                                        HealthCheck.data_too_large],
+            "derandomize": os.environ.get("FLOCKENV_EXPLORE") is None, "database": None}
+"""Every run draws the same examples (a suite that passes passes again); ``FLOCKENV_EXPLORE=1`` draws new ones
+(with ``--hypothesis-seed``), to look for more."""
 
 
 def attempt(f: Field, value: Any, make, use, allow_overflow: bool = False) -> str:
