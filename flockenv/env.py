@@ -31,7 +31,6 @@ from flockenv.rewards import RewardConfig
 from flockenv.scenarios import Scenario, check_real
 from flockenv.settings import DTYPES, OBS_MODES
 
-_ROW_INFO_KEYS = AGENT_INFO_KEYS + REWARD_INFO_KEYS
 __all__ = ["AGENT_INFO_KEYS", "DTYPES", "FlockingEnv", "INFO_KEYS", "INFO_MODES", "NEIGHBOUR_FEATURES",
            "OBSTACLE_FEATURES", "OBS_MODES", "REWARD_INFO_KEYS", "RESET_OPTIONS", "SUMMARY_INFO_KEYS",
            "SWARM_INFO_KEYS", "TARGET_FEATURES"]
@@ -333,7 +332,7 @@ class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
         """The swarm entries of the infos for the current states (t, J_q, d_a, d_o, n_edges, connected,
         centroid_to_target), whatever ``infos`` is."""
         self._check_reset("swarm_metrics")
-        return self._swarm_infos()
+        return self._core.swarm_metrics()[0]
 
     def episode_summary(self) -> metrics.EpisodeSummary:
         """Table 1's metrics of the episode so far, kept online (:class:`flockenv.metrics.RunningSummary`:
@@ -418,10 +417,6 @@ class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
         keys = list(obs)
         rows = zip(*(list(v) for v in obs.values()), strict=True)
         return {a: dict(zip(keys, row, strict=True)) for a, row in zip(self.agents, rows, strict=True)}
-
-    def _swarm_infos(self) -> dict[str, Any]:
-        """The swarm metrics of the current states (every agent's info holds them)."""
-        return self._core.swarm_metrics()[0]
 
     def _infos(self, saturated: np.ndarray, terms: np.ndarray | None, last: bool = False) -> dict[str, dict]:
         if self.info_mode == "minimal":
