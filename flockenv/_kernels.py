@@ -121,19 +121,81 @@ def finite_rows(values: np.ndarray):
 
 
 @_jit
+def all_finite(values: np.ndarray) -> bool:
+    """Whether every entry of ``values`` (any shape) is finite (NaN and inf are not)."""
+    for v in values.flat:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@_jit
 def first_non_finite(states: np.ndarray, rewards: np.ndarray, observations: np.ndarray) -> int:
     """0 if every state (M, n), reward (M,) and observation (M, D) is finite; else 1, 2 or 3: which of them is not
     (the first found, in that order). One pass: the guard that no NaN or inf leaves the env."""
-    for v in states.flat:
-        if not np.isfinite(v):
-            return 1
-    for v in rewards.flat:
-        if not np.isfinite(v):
-            return 2
-    for v in observations.flat:
-        if not np.isfinite(v):
-            return 3
+    if not all_finite(states):
+        return 1
+    if not all_finite(rewards):
+        return 2
+    if not all_finite(observations):
+        return 3
     return 0
+
+
+@_jit
+def first_non_finite_local(states: np.ndarray, rewards: np.ndarray, own: np.ndarray, neighbours: np.ndarray,
+                           beta_points: np.ndarray, target: np.ndarray) -> int:
+    """:func:`first_non_finite` with the local observation's measured parts (own state, neighbour states,
+    beta-points, target) in place of one observation array (no concatenated copy)."""
+    bad = first_non_finite(states, rewards, own)
+    if bad:
+        return bad
+    if all_finite(neighbours) and all_finite(beta_points) and all_finite(target):
+        return 0
+    return 3
+
+
+@_jit
+def record_samples(swarms: np.ndarray, steps: np.ndarray, d_a: np.ndarray, beta_dist: np.ndarray, r_beta: float,
+                   dt: float, transient_skip: float, safety_radius: float, d_a_now: np.ndarray, d_o_now: np.ndarray,
+                   min_d_a: np.ndarray, min_d_o: np.ndarray, first_near: np.ndarray, last_near: np.ndarray,
+                   obstacle_entries: np.ndarray, collisions: np.ndarray) -> np.ndarray:
+    """One sample of the swarms ``swarms`` (indices; their ``steps`` and ``d_a``, one each; ``beta_dist``
+    their robots' rows, one column per obstacle) into :class:`flockenv.metrics.RunningSummary`'s arrays, in place:
+    d_o (eq. 21: the smallest distance within r_beta, inf if none), the last d_a and d_o, min d_a (samples at
+    ``steps dt >= transient_skip`` only), min d_o, the first and last step near an obstacle, obstacle entries
+    (a centre inside: d_o < 0) and collisions after the transient (d_a < ``safety_radius``). Returns which
+    swarms are closer than ``safety_radius`` in the transient (their count needs the pairwise rule)."""
+    nb = len(d_a)
+    rows = beta_dist.shape[0] // nb if nb else 0
+    in_transient = np.zeros(nb, dtype=np.bool_)
+    for k in range(nb):
+        b = swarms[k]
+        d_o = np.inf
+        for r in range(k * rows, (k + 1) * rows):
+            for v in beta_dist[r]:
+                if v <= r_beta and v < d_o:
+                    d_o = v
+        step, d = steps[k], d_a[k]
+        after = step * dt >= transient_skip  # t >= t_0 + transient_skip, t_0 = 0
+        d_a_now[b] = d
+        d_o_now[b] = d_o
+        if after and d < min_d_a[b]:
+            min_d_a[b] = d
+        if d_o < min_d_o[b]:
+            min_d_o[b] = d_o
+        if d_o < np.inf:
+            if first_near[b] < 0:
+                first_near[b] = step
+            last_near[b] = step
+        if d_o < 0.0:  # a centre inside an obstacle: |q_io| < 0 (eq. 21)
+            obstacle_entries[b] += 1
+        if d < safety_radius:
+            if after:
+                collisions[b] += 1
+            else:
+                in_transient[k] = True
+    return in_transient
 
 
 @_jit

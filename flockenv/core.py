@@ -244,13 +244,12 @@ class SwarmCore:
     def _check_finite(self, when: str) -> None:
         """``FloatingPointError`` naming what became non-finite: no NaN or inf leaves the env (settings whose
         arithmetic overflows: a huge dt, noise or coordinates, a tiny mass or inertia)."""
-        obs, M = self.observations, len(self.x)
+        obs = self.observations
         if isinstance(obs, dict):  # the local observation's measured states and the points derived from them
-            sensed = np.concatenate([obs["state"], obs["neighbour_states"].reshape(M, -1),
-                                     obs["beta_points"].reshape(M, -1), obs["target"].reshape(M, -1)], axis=1)
+            bad = _kernels.first_non_finite_local(self.x, self.rewards, obs["state"], obs["neighbour_states"],
+                                                  obs["beta_points"], obs["target"])
         else:
-            sensed = obs
-        bad = _kernels.first_non_finite(self.x, self.rewards, sensed)
+            bad = _kernels.first_non_finite(self.x, self.rewards, obs)
         if bad:
             what = ("the robots' states", "the rewards", "the observations")[bad - 1]
             raise FloatingPointError(
@@ -386,9 +385,9 @@ class SwarmCore:
         rows, each_row = [], zip(*columns, strict=True)
         for swarm in per_swarm:
             for row in itertools.islice(each_row, N):  # the swarm's N rows
-                rows.append(info := swarm.copy())
-                for key, value in zip(ROW_INFO_KEYS, row, strict=True):  # one entry per key: the columns above
-                    info[key] = value
+                info = swarm.copy()
+                info.update(zip(ROW_INFO_KEYS, row, strict=True))  # one entry per key: the columns above
+                rows.append(info)
         return rows
 
     # ------------------------------------------------------------------ internals

@@ -289,6 +289,7 @@ class RunningSummary:
         self.u_sq_sum = np.zeros(B * self.n_agents)
         self.collisions = np.zeros(B, dtype=np.int64)
         self.obstacle_entries = np.zeros(B, dtype=np.int64)
+        self._swarm_index = np.arange(B)
         self.close_at_start: list[dict[tuple[int, int], float]] = [{} for _ in range(B)]
         """Each swarm's pairs (i, j) closer than the safety radius at its first sample, and their distance."""
 
@@ -331,31 +332,14 @@ class RunningSummary:
             if d_a_now < self.safety_radius:
                 self.collisions[0] += self._collided(0, step, after, pairs, 0)
             return
-        nb = len(d_a)
-        if beta_dist.shape[1]:
-            bd = beta_dist.reshape(nb, -1)
-            d_o = np.where(bd <= self.r_beta, bd, np.inf).min(axis=1)
-        else:
-            d_o = np.full(nb, np.inf)
-        self.d_a[swarms] = d_a
-        self.d_o[swarms] = d_o
-        after = steps * self.dt >= self.transient_skip  # t >= t_0 + transient_skip, t_0 = 0
-        self.min_d_a[swarms] = np.minimum(self.min_d_a[swarms], np.where(after, d_a, np.inf))
-        self.min_d_o[swarms] = np.minimum(self.min_d_o[swarms], d_o)
-        near = d_o < np.inf
-        first = self.first_near[swarms]
-        self.first_near[swarms] = np.where(near & (first < 0), steps, first)
-        self.last_near[swarms] = np.where(near, steps, self.last_near[swarms])
-        self.obstacle_entries[swarms] += d_o < 0  # a centre inside an obstacle: |q_io| < 0 (eq. 21)
-        close = d_a < self.safety_radius
-        if close.any():
-            self.collisions[swarms] += close & after  # after the transient: a collision
-            pairwise = close > after  # in the transient: pair by pair (a first sample records its close pairs)
-            if pairwise.any():
-                index = np.arange(self.n_swarms)[swarms]
-                for k in np.flatnonzero(pairwise).tolist():
-                    b = int(index[k])
-                    self.collisions[b] += self._collided(b, int(steps[k]), bool(after[k]), pairs, k * self.n_agents)
+        index = self._swarm_index[swarms] if isinstance(swarms, slice) else np.asarray(swarms)
+        in_transient = _kernels.record_samples(index, steps, d_a, beta_dist, self.r_beta, self.dt,
+                                               self.transient_skip, self.safety_radius, self.d_a, self.d_o,
+                                               self.min_d_a, self.min_d_o, self.first_near, self.last_near,
+                                               self.obstacle_entries, self.collisions)
+        for k in np.flatnonzero(in_transient).tolist():  # closer than the radius in the transient: pair by pair
+            b = int(index[k])
+            self.collisions[b] += self._collided(b, int(steps[k]), False, pairs, k * self.n_agents)
 
     def _collided(self, b: int, step: int, after: bool, pairs: tuple, first_row: int) -> bool:
         """Whether swarm ``b``'s sample (its d_a below the safety radius) counts as a collision: after the

@@ -166,6 +166,8 @@ def local_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, w
     else:
         ids = np.where(nb_mask, nb_idx - (np.arange(M) // n_agents * n_agents)[:, None], -1)
     has_target = world.with_target
+    target = np.empty((M, 2), dtype=dtype)
+    target[:] = world.target  # zeros without a target (a cast copy per row, as broadcast_to(...).astype)
     return {
         "state": x.astype(dtype),
         "neighbour_ids": ids,
@@ -174,6 +176,6 @@ def local_observations(model: Dynamics, sensed: Sensed, beta_dist: np.ndarray, w
         "beta_points": _kernels.selected_beta_agents(model.position(x), world.obstacles, ob_idx, ob_mask)
         .astype(dtype, copy=False),
         "beta_mask": ob_mask.astype(np.int8),
-        "target": np.broadcast_to(world.target, (M, 2)).astype(dtype),  # zeros without a target
+        "target": target,
         "target_mask": np.full((M, 1), has_target, dtype=np.int8),
     }

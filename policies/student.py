@@ -19,6 +19,7 @@ The shipped students (:data:`PRETRAINED`) load by scenario name, :func:`pretrain
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
@@ -28,7 +29,7 @@ import gymnasium
 import numpy as np
 
 from flockenv.validation import choice, integer, integers, real, reals
-from policies.learned import SB3Policy
+from policies.learned import ONE_THREAD_BELOW, SB3Policy
 
 STUDENT_FORMAT = 1
 """Version of the student files' layout (stored in the JSON)."""
@@ -205,10 +206,41 @@ class NumpyActor:
     def predict(self, observations: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
         """The mean actions (M, m) of normalised observations (M, D), as SB3's ``predict(deterministic=True)``."""
         h = np.asarray(observations, dtype=np.float32)
-        for weight, bias in self.layers[:-1]:
-            h = self.activation(h @ weight + bias)
-        weight, bias = self.layers[-1]
-        return np.clip(h @ weight + bias, self.action_space.low, self.action_space.high), None
+        with _one_blas_thread(len(h) < ONE_THREAD_BELOW):
+            for weight, bias in self.layers[:-1]:
+                h = self.activation(h @ weight + bias)
+            weight, bias = self.layers[-1]
+            out = h @ weight + bias
+        return np.clip(out, self.action_space.low, self.action_space.high), None
+
+
+_BLAS_LIBRARIES: list | None = None
+
+
+@contextmanager
+def _one_blas_thread(active: bool = True):
+    """NumPy's BLAS on one thread inside the block (``active``), then restored, as the torch student runs on one
+    thread below :data:`~policies.learned.ONE_THREAD_BELOW` rows: a 2 x 256 MLP on one swarm (20 rows) took 5.8 us
+    per agent-step on one OpenBLAS thread and 54-160 us on two while the other core was busy
+    (``python -m experiments.benchmark student``)."""
+    global _BLAS_LIBRARIES
+    if not active:
+        yield
+        return
+    if _BLAS_LIBRARIES is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS_LIBRARIES = ThreadpoolController().select(user_api="blas").lib_controllers
+    before = [lib.get_num_threads() for lib in _BLAS_LIBRARIES]
+    for lib, n in zip(_BLAS_LIBRARIES, before, strict=True):
+        if n != 1:
+            lib.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for lib, n in zip(_BLAS_LIBRARIES, before, strict=True):
+            if n != 1:
+                lib.set_num_threads(n)
 
 
 def save_student(path: str | Path, policy: Any, spec: StudentSpec, stats: ObsStats, meta: dict[str, Any]) -> Path:

@@ -214,3 +214,25 @@ def test_a_student_runs_without_torch(tmp_path):
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[2])})
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["NumpyActor", "11"]
+
+
+def test_the_numpy_actor_runs_small_batches_on_one_blas_thread_and_restores_the_count():
+    """Below ONE_THREAD_BELOW rows the numpy student runs BLAS on one thread (as the torch student runs torch on one),
+    and leaves the process's BLAS thread count as it found it."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from policies.student import _one_blas_thread
+
+    def blas_threads():
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        with _one_blas_thread():
+            assert set(blas_threads()) <= {1}
+        assert blas_threads() == before
+        with _one_blas_thread(active=False):
+            assert blas_threads() == before
+        with pytest.raises(RuntimeError), _one_blas_thread():
+            raise RuntimeError("an error inside the block")
+        assert blas_threads() == before
