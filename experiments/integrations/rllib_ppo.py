@@ -12,6 +12,15 @@ in this process. Each iteration's stats are printed and written to ``progress.cs
 
 ``--obs-mode local`` gives RLlib a ``Dict`` observation; RLlib's default encoders take flat vectors only,
 so an env-to-module ``FlattenObservations`` connector concatenates the entries first.
+
+An iteration's flocking metrics (Table 1's, :data:`flockenv.metrics.SUMMARY_FIELDS`, of each episode that
+ended in it) are means of their finite values; ``<key>_finite`` is the fraction of those episodes in which
+the value was finite. A metric infinite in every one of them is ``inf`` (d_a_final, min_d_a, J_q_final: no
+two robots within r_c; min_d_o: no obstacle ever within r_beta, always so on free_flocking); NaN means that
+no episode ended in the iteration (RLlib's mean over no value, as for episode_return_mean). t_o is 0 when
+no robot came within r_beta of an obstacle. ``--address`` is checked first
+(:func:`experiments.sweep.check_address`): one line naming the cause (the token, a firewall, a version
+mismatch) if Ray cannot use it, before the results folder is made.
 """
 
 from __future__ import annotations
@@ -33,6 +42,8 @@ from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 from ray.tune.registry import register_env
 
 import flockenv
+from experiments.io import jsonable, usage_error
+from experiments.sweep import RayAddressError, connect_ray
 from flockenv.metrics import SUMMARY_FIELDS
 
 ENV_NAME = "flockenv"
@@ -40,7 +51,10 @@ POLICY = "shared"
 SUMMARY_KEYS = SUMMARY_FIELDS
 STAT_KEYS = ("iteration", "env_steps_sampled", "agent_steps_sampled", "episodes", "episode_return_mean",
              "return_per_robot_mean", "episode_len_mean", "total_loss", "policy_loss", "vf_loss", "entropy",
-             *SUMMARY_KEYS, "time_s")
+             *SUMMARY_KEYS, *(f"{key}_finite" for key in SUMMARY_KEYS), "time_s")
+WINDOW = 100
+"""At most this many of an iteration's episodes per env runner go into a flocking metric's mean (RLlib's window;
+RLlib 2.60 empties it at every iteration, and over several env runners takes the mean of their means)."""
 
 
 def make_env(env_config: dict[str, Any]) -> ParallelPettingZooEnv:
@@ -59,15 +73,27 @@ def _number(value: Any) -> float:
 def log_flocking_summary(*, episode: Any, metrics_logger: Any, **kwargs: Any) -> None:
     """RLlib ``on_episode_end`` callback: log the env's episode summary (the last info) as ``flocking/<key>``.
 
-    flockenv puts Table 1's metrics of the episode into every robot's last info as ``summary_<key>`` entries.
-    Infinite values (e.g. d_a_final when no two robots are within r_c, min_d_o when no obstacle came within
-    r_beta) are left out of the means.
+    flockenv puts Table 1's metrics of the episode into every robot's last info as ``summary_<key>`` entries;
+    some are infinite by definition in an episode (d_a_final when no two robots are within r_c, min_d_o when no
+    obstacle came within r_beta). Only finite values go into the mean ``flocking/<key>``; ``flocking/<key>_finite``
+    (1 or 0 per episode) counts them, so that :func:`iteration_stats` tells "inf in every episode" from "no episode".
     """
     info = next(iter(episode.get_infos(-1).values()), {})
     for key in SUMMARY_KEYS:
         value = _number(info.get(f"summary_{key}"))
+        metrics_logger.log_value(("flocking", f"{key}_finite"), float(math.isfinite(value)), reduce="mean",
+                                 window=WINDOW)
         if math.isfinite(value):
-            metrics_logger.log_value(("flocking", key), value, reduce="mean", window=100)
+            metrics_logger.log_value(("flocking", key), value, reduce="mean", window=WINDOW)
+
+
+def flocking_metric(flocking: dict[str, Any], key: str) -> float:
+    """One flocking metric of an iteration: the mean of its finite values, ``inf`` if it was infinite in every
+    episode that ended, NaN if none ended (RLlib then reports NaN or nothing)."""
+    mean, finite = _number(flocking.get(key)), _number(flocking.get(f"{key}_finite"))
+    if not math.isnan(mean):
+        return mean
+    return math.inf if finite == 0.0 else math.nan
 
 
 def build_config(env_config: dict[str, Any], num_env_runners: int = 1, batch_size: int = 1000,
@@ -108,7 +134,8 @@ def iteration_stats(result: dict[str, Any], iteration: int, n_agents: int, secon
         "policy_loss": _number(learner.get("policy_loss")),
         "vf_loss": _number(learner.get("vf_loss")),
         "entropy": _number(learner.get("entropy")),
-        **{key: _number(runners.get("flocking", {}).get(key)) for key in SUMMARY_KEYS},
+        **{key: flocking_metric(runners.get("flocking", {}), key) for key in SUMMARY_KEYS},
+        **{f"{key}_finite": _number(runners.get("flocking", {}).get(f"{key}_finite")) for key in SUMMARY_KEYS},
         "time_s": seconds,
     }
 
@@ -124,8 +151,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=100, help="episode length (steps of dt)")
     p.add_argument("--batch-size", type=int, default=1000, help="env steps sampled per iteration")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--address", default=None, help="Ray cluster address ('auto', 'ray://host:10001'); "
-                   "default: a new local Ray on this machine")
+    p.add_argument("--address", default=None, help="the Ray cluster's head, HOST:PORT (or 'auto', "
+                   "'ray://host:10001'); with Ray's token authentication export RAY_AUTH_MODE=token and the head's "
+                   "token first (docs/sweeps.md); default: a new local Ray on this machine")
     p.add_argument("--out", default=None, help="results folder (default results/rllib_ppo_<time>)")
     args = p.parse_args(argv)
     if args.num_env_runners < 1:
@@ -133,43 +161,66 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def start_ray(address: str | None, num_env_runners: int) -> bool:
+    """Join the cluster at ``address`` (:func:`experiments.sweep.connect_ray`: one line and exit status 2 if Ray
+    cannot) or start a local Ray of one CPU per env runner and one for the learner; False if Ray was running."""
+    if ray.is_initialized():
+        return False
+    if address:
+        try:
+            connect_ray(address, log_to_driver=True)
+        except RayAddressError as err:
+            usage_error(f"--address: {err}")
+        return True
+    cpus = max(2, num_env_runners + 1)
+    print(f"starting a local Ray of {cpus} CPUs ...", flush=True)
+    t0 = time.perf_counter()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # send no usage report
+    # "local": never join a cluster named by RAY_ADDRESS
+    ray.init(address="local", num_cpus=cpus, include_dashboard=False)
+    print(f"Ray started in {time.perf_counter() - t0:.1f} s", flush=True)
+    return True
+
+
 def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     """Train, print and write per-iteration stats; returns them (one dict per iteration)."""
     args = parse_args(argv)
     env_config = {"scenario": args.scenario, "n_agents": args.n_agents, "obs_mode": args.obs_mode,
                   "max_steps": args.max_steps, "initial_states": "random"}
+    started_ray = start_ray(args.address, args.num_env_runners)  # before the folder: a bad --address makes none
     out = Path(args.out) if args.out else Path("results") / f"rllib_ppo_{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
-    started_ray = not ray.is_initialized()
-    if started_ray and args.address:
-        ray.init(address=args.address)
-    elif started_ray:  # "local": never join a cluster named by RAY_ADDRESS; one CPU per runner + the learner
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # send no usage report
-        ray.init(address="local", num_cpus=max(2, args.num_env_runners + 1), include_dashboard=False)
-    register_env(ENV_NAME, make_env)
-    config = build_config(env_config, args.num_env_runners, args.batch_size, args.seed)
-    (out / "config.json").write_text(json.dumps({"args": vars(args), "env_config": env_config}, indent=2))
-    algo = config.build_algo()
     rows: list[dict[str, float]] = []
     try:
-        for i in range(1, args.iterations + 1):
-            t0 = time.perf_counter()
-            result = algo.train()
-            rows.append(iteration_stats(result, i, args.n_agents, time.perf_counter() - t0))
-            r = rows[-1]
-            print(f"iter {i:3d}  env steps {r['env_steps_sampled']:8.0f}  episode return "
-                  f"{r['episode_return_mean']:10.3f}  per robot {r['return_per_robot_mean']:9.3f}  "
-                  f"loss {r['total_loss']:9.4f}  d_a_final {r['d_a_final']:6.2f}  {r['time_s']:.1f} s", flush=True)
+        register_env(ENV_NAME, make_env)
+        config = build_config(env_config, args.num_env_runners, args.batch_size, args.seed)
+        (out / "config.json").write_text(json.dumps({"args": vars(args), "env_config": env_config}, indent=2))
+        print(f"building PPO: {args.num_env_runners} env runner(s) (Ray actors, each making the env) and the "
+              "learner; RLlib takes a while here ...", flush=True)
+        t0 = time.perf_counter()
+        algo = config.build_algo()
+        print(f"PPO built in {time.perf_counter() - t0:.1f} s; {args.iterations} iteration(s) of {args.batch_size} "
+              "env steps, the first one slowest ...", flush=True)
+        try:
+            for i in range(1, args.iterations + 1):
+                t0 = time.perf_counter()
+                result = algo.train()
+                rows.append(iteration_stats(result, i, args.n_agents, time.perf_counter() - t0))
+                r = rows[-1]
+                print(f"iter {i:3d}  env steps {r['env_steps_sampled']:8.0f}  episode return "
+                      f"{r['episode_return_mean']:10.3f}  per robot {r['return_per_robot_mean']:9.3f}  "
+                      f"loss {r['total_loss']:9.4f}  d_a_final {r['d_a_final']:6.2f}  {r['time_s']:.1f} s",
+                      flush=True)
+        finally:
+            algo.stop()
     finally:
-        algo.stop()
         if started_ray:
             ray.shutdown()
     with open(out / "progress.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=STAT_KEYS)
         writer.writeheader()
         writer.writerows(rows)
-    (out / "progress.json").write_text(json.dumps([{k: (v if math.isfinite(v) else None) for k, v in r.items()}
-                                                   for r in rows], indent=2))
+    (out / "progress.json").write_text(json.dumps(jsonable(rows), indent=2))  # NaN -> null, inf -> "inf"
     print(f"results: {out.resolve()}")
     return rows
 

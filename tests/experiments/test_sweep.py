@@ -3,6 +3,7 @@ same results on Ray as in one process; output folders claimed by one run each.""
 
 import json
 import os
+import socket
 import stat
 
 import pytest
@@ -85,14 +86,18 @@ def test_bad_sweeps_are_refused(tmp_path):
         Run("../escape", {})
 
 
-def test_on_ray_the_results_are_those_of_one_process(tmp_path):
+def test_on_ray_the_results_are_those_of_one_process(tmp_path, monkeypatch):
     pytest.importorskip("ray")
     one = run_sweep(square, runs(6), tmp_path / "one", progress=False)
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")  # --workers never joins a cluster named there
     two = run_sweep(square, runs(6), tmp_path / "two", workers=2, progress=False)
     assert one == two
     for x in range(6):
-        assert (json.loads((tmp_path / "one" / f"run{x}.json").read_text())
-                == json.loads((tmp_path / "two" / f"run{x}.json").read_text()))
+        files = [json.loads((tmp_path / sweep / f"run{x}.json").read_text()) for sweep in ("one", "two")]
+        same = [{k: v for k, v in f.items() if k != "ran_on"} for f in files]
+        assert same[0] == same[1]  # the same settings and result
+        assert files[0]["ran_on"] == {"hostname": socket.gethostname(), "pid": os.getpid()}  # in this process
+        assert files[1]["ran_on"]["pid"] != os.getpid() and len(files[1]["ran_on"]["node_id"]) == 56  # a Ray worker
 
 
 # ---------------------------------------------------------------------- output folders

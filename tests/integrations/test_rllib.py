@@ -7,6 +7,7 @@ import csv
 import json
 import math
 import os
+import socket
 
 import pytest
 
@@ -54,9 +55,58 @@ def check_training(rows: list[dict[str, float]]) -> None:
             assert math.isfinite(r[key]), (key, r)
         assert r["return_per_robot_mean"] == pytest.approx(r["episode_return_mean"] / N_AGENTS)
         # the env's last info reached the on_episode_end callback through RLlib's episode (the summary's
-        # rms_input is > 0 for a stochastic policy; d_a_final is inf, so left out, when no two robots meet)
-        assert math.isfinite(r["rms_input"]) and r["rms_input"] > 0, r
-        assert math.isnan(r["d_a_final"]) or r["d_a_final"] > 0, r
+        # rms_input is > 0 for a stochastic policy); no metric is NaN once episodes ended: a mean of the finite
+        # values, or inf where every episode had it inf (d_a_final when no two robots meet)
+        assert math.isfinite(r["rms_input"]) and r["rms_input"] > 0 and r["rms_input_finite"] == 1.0, r
+        for key in rllib_ppo.SUMMARY_KEYS:
+            assert r[key] > 0 or (key == "t_o" and r[key] == 0.0), (key, r)
+            assert 0.0 <= r[f"{key}_finite"] <= 1.0 and (r[f"{key}_finite"] > 0) == math.isfinite(r[key]), (key, r)
+
+
+class _Episode:
+    def __init__(self, summary):
+        self.summary = summary
+
+    def get_infos(self, index):
+        return {"robot_0": {f"summary_{k}": v for k, v in self.summary.items()}}
+
+
+class _Logger:
+    def __init__(self):
+        self.values = {}
+
+    def log_value(self, key, value, reduce, window):
+        assert reduce == "mean" and window == rllib_ppo.WINDOW
+        self.values.setdefault("/".join(key), []).append(value)
+
+    def reduced(self):
+        return {k.split("/")[1]: sum(v) / len(v) for k, v in self.values.items()}
+
+
+def test_flocking_metrics_are_finite_means_or_inf_never_nan_once_episodes_ended():
+    """Why d_a_final and min_d_o read NaN through RLlib before: the callback left infinite values out, so a metric
+    infinite in every episode (min_d_o without obstacles) was never logged and read as missing."""
+    logger = _Logger()
+    for d_a in (2.0, math.inf, 4.0):
+        rllib_ppo.log_flocking_summary(episode=_Episode({"d_a_final": d_a, "min_d_o": math.inf, "t_o": 0.0}),
+                                       metrics_logger=logger)
+    flocking = logger.reduced()
+    assert rllib_ppo.flocking_metric(flocking, "d_a_final") == 3.0 and flocking["d_a_final_finite"] == 2 / 3
+    assert rllib_ppo.flocking_metric(flocking, "min_d_o") == math.inf and flocking["min_d_o_finite"] == 0.0
+    assert rllib_ppo.flocking_metric(flocking, "t_o") == 0.0  # by definition, when no robot came near an obstacle
+    assert math.isnan(rllib_ppo.flocking_metric({}, "d_a_final"))  # no episode has ended yet
+
+
+def test_an_address_ray_cannot_use_is_one_line_before_any_folder(tmp_path, capsys):
+    """--address is checked first: one line naming the cause (here nothing listens there), no results folder."""
+    assert not ray.is_initialized()  # (runs before the module's local Ray)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(SystemExit) as exit_:
+        rllib_ppo.main(["--address", f"127.0.0.1:{port}", "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2 and not (tmp_path / "out").exists()
+    assert f"cannot reach the Ray cluster at 127.0.0.1:{port}: nothing listens" in capsys.readouterr().err
 
 
 def test_wrapped_env_follows_rllib_multi_agent_api():
@@ -74,9 +124,15 @@ def test_wrapped_env_follows_rllib_multi_agent_api():
         assert all(env.observation_space[a].contains(o) for a, o in obs.items())
 
 
-def test_ppo_flat_observations(local_ray, tmp_path):
-    """Default flat Box observations: PPO, one shared policy, sampling on one Ray worker."""
-    check_training(train(tmp_path))
+def test_ppo_flat_observations(local_ray, tmp_path, capsys):
+    """Default flat Box observations: PPO, one shared policy, sampling on one Ray worker; free flocking has no
+    obstacle, so min_d_o is inf in every episode (no NaN) and t_o 0; the setup says what it does."""
+    rows = train(tmp_path)
+    check_training(rows)
+    assert all(r["min_d_o"] == math.inf and r["min_d_o_finite"] == 0.0 and r["t_o"] == 0.0 for r in rows)
+    assert json.loads((tmp_path / "progress.json").read_text())[0]["min_d_o"] == "inf"
+    out = capsys.readouterr().out
+    assert "building PPO: 1 env runner(s)" in out and "PPO built in" in out
 
 
 @pytest.mark.parametrize("scenario", ["free_flocking", "obstacles"])
