@@ -94,16 +94,16 @@ def unicycle_step(x: np.ndarray, u: np.ndarray, dt: float, mass: float, inertia:
 
 
 @_jit
-def unicycle_frame(x: np.ndarray):
-    """The world-frame velocity (M, 2) of :meth:`flockenv.dynamics.Unicycle.velocity` and the cosine and sine (M,)
-    of the heading of rows ``x`` (M, 5): what a flat observation needs of the own state, one cos and sin a row."""
+def unicycle_frame(x: np.ndarray) -> np.ndarray:
+    """The world-frame velocity of :meth:`flockenv.dynamics.Unicycle.velocity` and the cosine and sine of the
+    heading of rows ``x`` (M, 5), as one array (M, 4): [v cos(psi), v sin(psi), cos(psi), sin(psi)] (one array
+    to return, one cos and sin a row): what a flat observation needs of the own state."""
     M = x.shape[0]
-    velocity, cos, sin = np.empty((M, 2)), np.empty(M), np.empty(M)
+    frame = np.empty((M, 4))
     for r in range(M):
         c, s = np.cos(x[r, 2]), np.sin(x[r, 2])
-        cos[r], sin[r] = c, s
-        velocity[r, 0], velocity[r, 1] = c * x[r, 3], s * x[r, 3]
-    return velocity, cos, sin
+        frame[r, 0], frame[r, 1], frame[r, 2], frame[r, 3] = c * x[r, 3], s * x[r, 3], c, s
+    return frame
 
 
 @_jit

@@ -156,7 +156,8 @@ class Unicycle:
     def frame_rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``velocity(x)``, ``cos(heading(x))`` and ``sin(heading(x))`` of float rows ``x`` (M, 5), compiled (the
         same values, bit for bit): what the environment's flat observation needs of each robot's own state."""
-        return _kernels.unicycle_frame(x)
+        frame = _kernels.unicycle_frame(x)
+        return frame[:, :2], frame[:, 2], frame[:, 3]
 
     def body_features(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x)[..., 3:5]

@@ -12,7 +12,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from flockenv import metrics, settings
+from flockenv import _kernels, metrics, settings
 from flockenv.adapter import SwarmAdapter
 from flockenv.core import (
     AGENT_INFO_KEYS,
@@ -275,8 +275,8 @@ class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
             self._states_log.append(core.x)  # never written in place: each step makes a new array
             self._actions_log.append(core.applied_inputs)
             self._times_log.append(self._t)
-        ended = core.episode_ends()
-        terminated, truncated = bool(ended[0][0]), bool(ended[1][0])
+        terminated, truncated = core.episode_ends()
+        terminated, truncated = terminated.item(), truncated.item()  # one swarm
         observations = self._observation_dicts()
         infos = self._infos(saturated, core.reward_terms, last=terminated or truncated)
         agents = self.agents
@@ -317,7 +317,7 @@ class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
 
     @property
     def _t(self) -> float:
-        return self._core.steps.item() * self.dt
+        return self._core.steps.item() * self.settings.scenario.dt
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The episode so far: times (T+1,), states (T+1, N, n), applied actions (T, N, m)."""
@@ -392,7 +392,8 @@ class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
                 values = None
             if values is not None and values.dtype.kind in "fiu" and values.shape == (n, m):  # real, (N, m)
                 names = list(actions)
-                values = self._core.finite_inputs(values, names.__getitem__)  # the core's rule, naming the agent
+                u, finite = _kernels.finite_rows(values)  # a float64 copy, and whether all are finite
+                values = u if finite else self._core.finite_inputs(values, names.__getitem__)  # raises, naming one
                 if names == self.possible_agents:
                     return values
                 u = np.empty((n, m))

@@ -365,11 +365,11 @@ class RunningSummary:
         """For ``swarms`` after ``steps`` steps each with their current J_q (eq. 31): the values of
         :data:`SUMMARY_FIELDS` (d_a_final, min_d_a, min_d_o, t_o, rms_input, J_q_final) of each, as floats."""
         if self.n_swarms == 1:
-            step = int(steps[0])
+            step = steps.item()
             rms = float(np.add.reduce(np.sqrt(self.u_sq_sum / step))) if step > 0 else 0.0
-            first = int(self.first_near[0])
-            t_o = int(self.last_near[0]) * self.dt - first * self.dt if first >= 0 else 0.0
-            return [(float(self.d_a[0]), float(self.min_d_a[0]), float(self.min_d_o[0]), t_o, rms, float(j_q[0]))]
+            first = self.first_near.item()
+            t_o = self.last_near.item() * self.dt - first * self.dt if first >= 0 else 0.0
+            return [(self.d_a.item(), self.min_d_a.item(), self.min_d_o.item(), t_o, rms, float(j_q[0]))]
         N = self.n_agents
         per_row = np.sqrt(self.u_sq_sum.reshape(self.n_swarms, N)[swarms] / np.maximum(steps, 1)[:, None])
         rms = np.where(steps > 0, per_row.sum(axis=1), 0.0)
