@@ -24,6 +24,10 @@ still closer than d (see the reference notes). ``--transient-skip 0`` keeps ever
     python -m experiments.compare --policies nldmpf olfati-saber runs/ppo/model.zip
     python -m experiments.compare --policies nldmpf olfati-saber distilled --seeds 10 --min-separation 2
     python -m experiments.compare --solver exact --animate   # + animation.mp4 / .gif of the runs
+    python -m experiments.compare --policies zero random distilled --shield   # each inside the safety shield
+
+``--shield`` puts every compared policy inside the safety shield (:class:`policies.shield.SafetyShield`,
+docs/safety.md): its rows are named ``shielded:<name>``; ``shielded:SPEC`` shields one policy of a list.
 """
 
 from __future__ import annotations
@@ -60,15 +64,21 @@ NLDMPF_BY_SOLVER = {solver: name for name, solver in registry.NLDMPF_NAMES.items
 
 
 def expand_specs(specs: list[str], solver: str) -> list[str]:
-    """Replace ``nldmpf`` by the NLDMPF row(s) of ``--solver`` (exact, original or both)."""
+    """Replace ``nldmpf`` (and ``shielded:nldmpf``) by the NLDMPF row(s) of ``--solver`` (exact, original or both)."""
     from policies.nldmpf import SOLVERS
 
     if solver not in (*SOLVERS, "both"):
         raise ValueError(f"solver must be one of {SOLVERS} or both, got {solver!r}")
     modes = list(SOLVERS) if solver == "both" else [solver]
     out: list[str] = []
+    shield = registry.SHIELD_PREFIX
     for spec in specs:
-        out += [NLDMPF_BY_SOLVER[m] for m in modes] if spec == "nldmpf" else [spec]
+        if spec == "nldmpf":
+            out += [NLDMPF_BY_SOLVER[m] for m in modes]
+        elif spec == f"{shield}nldmpf":
+            out += [f"{shield}{NLDMPF_BY_SOLVER[m]}" for m in modes]
+        else:
+            out.append(spec)
     return list(dict.fromkeys(out))  # each row once
 
 
@@ -324,6 +334,7 @@ def model_files_sha256(spec: str) -> dict[str, str] | None:
     from policies.student import file_sha256
 
     path = split_spec(spec)[1]
+    path = path.removeprefix(registry.SHIELD_PREFIX)  # a shielded model: the files of the model inside
     if path in POLICY_NAMES or not Path(path).exists():
         return None
     path = Path(path)
@@ -340,9 +351,13 @@ def _file_safe(name: str) -> str:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Reproduce Table 1 and Figs. 3-4 of the paper.")
     parser.add_argument("--policies", nargs="+", action="extend", default=None,
-                        help="nldmpf, nldmpf-original, olfati-saber, distilled (the shipped student) and/or paths of "
-                             "saved learned policies (an SB3 .zip or a student .npz); NAME=SPEC names a policy's rows "
-                             "(default: nldmpf olfati-saber; given twice, both lists)")
+                        help="nldmpf, nldmpf-original, olfati-saber, distilled (the shipped student), zero, random "
+                             "and/or paths of saved learned policies (an SB3 .zip or a student .npz); NAME=SPEC names "
+                             "a policy's rows, shielded:SPEC puts one inside the safety shield (default: nldmpf "
+                             "olfati-saber; given twice, both lists)")
+    parser.add_argument("--shield", action="store_true",
+                        help="run every policy inside the safety shield (policies.shield, docs/safety.md): rows "
+                             "shielded:<name>")
     parser.add_argument("--solver", default="exact", choices=[*NLDMPF_BY_SOLVER, "both"],
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
                              "quasi-Newton SQP emulated (row nldmpf-original, ~7 min) or both; default exact")
@@ -479,6 +494,8 @@ def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
     duration = QUICK_DURATION if args.quick and args.duration is None else args.duration
     specs = expand_specs(args.policies, args.solver)
+    if args.shield:
+        specs = list(dict.fromkeys(registry.shielded_spec(spec) for spec in specs))
     try:  # every model loads and the rows' names are fine, before the folder is claimed
         check_rows(specs, args.scenario, args.seeds > 0 or args.perturb is not None, nldmpf_options(args))
     except (ValueError, OSError, KeyError) as err:
@@ -502,6 +519,11 @@ def main(argv: list[str] | None = None) -> Path:
             print(f"{name} (QPs by {stats['qp_solver']}): {stats['mean_sqp_iterations']:.2f} SQP iterations per "
                   f"agent-step, {stats['ms_per_agent_step']:.2f} ms per agent-step, {stats['qp_failures']} QP "
                   f"failures, {stats['fallbacks']} fallbacks")
+        if "shield_agent_steps" in stats:
+            print(f"{name}: the shield changed {stats['shield_active']} and found infeasible "
+                  f"{stats['shield_infeasible']} of {stats['shield_agent_steps']} agent-steps' inputs (smallest "
+                  f"barrier {stats['shield_min_barrier']:.3f} m, {stats['shield_ms_per_agent_step']:.4f} ms per "
+                  "agent-step)")
     print(f"\nresults written to {out.resolve()}")
     return out
 

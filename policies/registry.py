@@ -1,8 +1,10 @@
 """Policies by name, and the env each one reads: the one place that knows both.
 
-A policy spec is a name of :data:`POLICY_NAMES` (the paper's controllers and the shipped student) or the path of a
-saved model (a stable-baselines3 ``.zip``, a student ``.npz``), optionally as ``NAME=SPEC`` to give its results a
-name of its own (two checkpoints of one run side by side)::
+A policy spec is a name of :data:`POLICY_NAMES` (the paper's controllers, the shipped student, the zero and random
+baselines) or the path of a saved model (a stable-baselines3 ``.zip``, a student ``.npz``), optionally as
+``NAME=SPEC`` to give its results a name of its own (two checkpoints of one run side by side). ``shielded:SPEC``
+is the policy of SPEC inside the safety shield (:class:`policies.shield.SafetyShield`, docs/safety.md), named
+``shielded:<its name>``::
 
     >>> from policies.registry import make_env, make_policy
     >>> policy = make_policy("olfati-saber")
@@ -26,9 +28,21 @@ NLDMPF_NAMES = {"nldmpf": "exact", "nldmpf-original": "original"}
 """The NLDMPF spec of each solver mode (:data:`policies.nldmpf.SOLVERS`): this project's exact SQP, or the
 original's quasi-Newton SQP emulated."""
 ALIASES = {"olfati_saber": "olfati-saber", "os": "olfati-saber"}
-POLICY_NAMES = (*NLDMPF_NAMES, "olfati-saber", "distilled")
-"""The policies known by name: NLDMPF (both solver modes), Olfati-Saber and ``distilled`` (the shipped student of
-the scenario, :func:`policies.student.pretrained`)."""
+POLICY_NAMES = (*NLDMPF_NAMES, "olfati-saber", "distilled", "zero", "random")
+"""The policies known by name: NLDMPF (both solver modes), Olfati-Saber, ``distilled`` (the shipped student of
+the scenario, :func:`policies.student.pretrained`) and the baselines ``zero`` (zero input) and ``random`` (inputs
+uniform in the box, seeded by ``make_policy``'s ``seed``; :mod:`policies.learned`)."""
+SHIELD_PREFIX = "shielded:"
+"""``shielded:SPEC``: the policy of SPEC inside the safety shield (:class:`policies.shield.SafetyShield`)."""
+
+
+def shielded_spec(spec: str) -> str:
+    """``spec`` inside the shield: ``SPEC`` -> ``shielded:SPEC``, ``NAME=SPEC`` -> ``shielded:NAME=shielded:SPEC``
+    (the rows keep the user's name, marked); a shielded spec is returned as it is."""
+    name, rest = split_spec(spec)
+    if rest.startswith(SHIELD_PREFIX):
+        return spec
+    return f"{SHIELD_PREFIX}{name}={SHIELD_PREFIX}{rest}" if name is not None else f"{SHIELD_PREFIX}{rest}"
 
 
 def split_spec(spec: str) -> tuple[str | None, str]:
@@ -43,6 +57,12 @@ def split_spec(spec: str) -> tuple[str | None, str]:
 def check_spec(spec: str) -> None:
     """``ValueError`` for a spec :func:`make_policy` would not know (cheap: check every spec before a run starts)."""
     spec = split_spec(spec)[1]
+    if spec.startswith(SHIELD_PREFIX):
+        spec = spec[len(SHIELD_PREFIX):]
+        if not spec:
+            raise ValueError("shielded: needs the spec of the policy to shield, e.g. shielded:distilled")
+        if spec.startswith(SHIELD_PREFIX):
+            raise ValueError(f"'{SHIELD_PREFIX}{spec}': a policy is shielded once")
     if spec in POLICY_NAMES or spec in ALIASES:
         return
     if spec.endswith((".npz", ".json")):
@@ -52,7 +72,7 @@ def check_spec(spec: str) -> None:
         raise ValueError(f"no saved model at {spec!r} (an SB3 .zip)")
     elif not Path(spec).exists():
         raise ValueError(f"unknown policy {spec!r}: use one of {POLICY_NAMES} or the path of a saved model "
-                         "(an SB3 .zip or a student .npz)")
+                         f"(an SB3 .zip or a student .npz), optionally as {SHIELD_PREFIX}SPEC")
 
 
 def make_policy(spec: str, scenario: str = "obstacles", nldmpf: dict[str, Any] | None = None,
@@ -61,11 +81,19 @@ def make_policy(spec: str, scenario: str = "obstacles", nldmpf: dict[str, Any] |
 
     :param nldmpf: the exact NLDMPF's backend options (``qp_solver``, ``workers``:
         :func:`policies.nldmpf.backend_for`); the original solver's row always runs on Clarabel.
-    :param network: the communication network of NLDMPF and Olfati-Saber (default ideal), ``seed`` its randomness.
+    :param network: the communication network of NLDMPF and Olfati-Saber (default ideal), ``seed`` its randomness
+        (and the ``random`` baseline's inputs').
     """
     name, spec = split_spec(spec)
-    spec = ALIASES.get(spec, spec)
-    policy = _make(spec, scenario, nldmpf, network, seed)
+    if spec.startswith(SHIELD_PREFIX):
+        check_spec(spec)
+        from policies.shield import SafetyShield
+
+        inner = spec[len(SHIELD_PREFIX):]
+        policy = SafetyShield(_make(ALIASES.get(inner, inner), scenario, nldmpf, network, seed))
+    else:
+        spec = ALIASES.get(spec, spec)
+        policy = _make(spec, scenario, nldmpf, network, seed)
     if name is not None:
         policy.name = name
     return policy
@@ -85,6 +113,10 @@ def _make(spec: str, scenario: str, nldmpf: dict[str, Any] | None, network: Netw
 
         return OlfatiSaber.from_paper(network=network, seed=seed)
     check_spec(spec)
+    if spec in ("zero", "random"):
+        from policies.learned import RandomPolicy, ZeroPolicy
+
+        return ZeroPolicy() if spec == "zero" else RandomPolicy(seed)
     if spec == "distilled":
         from policies.student import pretrained
 

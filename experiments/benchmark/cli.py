@@ -9,12 +9,20 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from experiments.benchmark import compare, env, nldmpf, student, sweep, vector  # noqa: F401 - importing registers them
+from experiments.benchmark import (  # noqa: F401 - importing registers them
+    compare,
+    env,
+    nldmpf,
+    shield,
+    student,
+    sweep,
+    vector,
+)
 from experiments.benchmark.common import SECTIONS, machine_info, write_results
 from experiments.benchmark.nldmpf import PAPER_S_PER_AGENT_STEP
 from experiments.benchmark.others import worker_loop
 
-ORDER = ("env", "nldmpf", "nldmpf-scale", "student", "vector", "scale", "compare", "sweep")
+ORDER = ("env", "nldmpf", "nldmpf-scale", "student", "shield", "vector", "scale", "compare", "sweep")
 """The order of ``all`` (and of ``--help``); sections registered elsewhere follow."""
 
 
@@ -68,10 +76,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sweep-workers", type=int, nargs="+", default=[2], help="Ray workers to time (sweep)")
     parser.add_argument("--student", default=None, help="student .npz to time (student; default: the shipped one)")
     parser.add_argument("--student-steps", type=int, default=200, help="control steps of the obstacle run (student)")
+    parser.add_argument("--shield-steps", type=int, default=200,
+                        help="control steps of the obstacle run (shield; NLDMPF for each --qp-solver)")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    for name in ("nldmpf_steps", "nldmpf_scale_steps", "student_steps", "robots_per_swarm", "sweep_seeds"):
+    for name in ("nldmpf_steps", "nldmpf_scale_steps", "student_steps", "shield_steps", "robots_per_swarm",
+                 "sweep_seeds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.steps < 0:

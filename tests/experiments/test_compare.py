@@ -68,6 +68,18 @@ def test_compare_perturbed_starts_report_the_spread(tmp_path):
             compare.main(bad + ["--out", str(tmp_path / "bad"), "--no-progress"])
 
 
+def test_compare_shield_puts_every_policy_inside_the_shield(tmp_path):
+    out = compare.main(["--policies", "zero", "bc=distilled", "--shield", "--duration", "3", "--out",
+                        str(tmp_path / "sh"), "--no-progress"])
+    rows = json.loads((out / "summary.json").read_text())
+    assert [r["policy"] for r in rows] == ["shielded:zero", "shielded:bc"]
+    stats = json.loads((out / "diagnostics.json").read_text())["shielded:zero"]["policy_stats"]
+    assert stats["shield_agent_steps"] == 10 * 20 and stats["shield_infeasible"] == 0
+    assert (out / "trajectory_shielded_zero.npz").exists() and (out / "trajectory_shielded_bc.npz").exists()
+    assert compare.expand_specs(["shielded:nldmpf"], "both") == ["shielded:nldmpf", "shielded:nldmpf-original"]
+    assert compare.model_files_sha256("shielded:distilled") is None
+
+
 def test_expand_specs_by_solver():
     assert compare.expand_specs(["nldmpf", "olfati-saber"], "both") == ["nldmpf", "nldmpf-original", "olfati-saber"]
     assert compare.expand_specs(["nldmpf"], "original") == ["nldmpf-original"]
