@@ -15,7 +15,6 @@ gives what a core of one swarm gives from the same seed and actions, bit for bit
 from __future__ import annotations
 
 import difflib
-import itertools
 import math
 import warnings
 from collections.abc import Callable
@@ -382,12 +381,10 @@ class SwarmCore:
             terms = np.zeros((len(TERM_NAMES), self.n_rows))
         # per-row entries from Python lists (indexing numpy arrays element by element is slow at large N)
         columns = [nbrs.degree.tolist(), saturated.tolist(), self.saturation_count.tolist(), *terms.tolist()]
-        rows, each_row = [], zip(*columns, strict=True)
-        for swarm in per_swarm:
-            for row in itertools.islice(each_row, N):  # the swarm's N rows
-                info = swarm.copy()
-                info.update(zip(ROW_INFO_KEYS, row, strict=True))  # one entry per key: the columns above
-                rows.append(info)
+        rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
+        for key, column in zip(ROW_INFO_KEYS, columns, strict=True):  # one entry per key: the columns above
+            for info, value in zip(rows, column, strict=True):
+                info[key] = value
         return rows
 
     # ------------------------------------------------------------------ internals
