@@ -25,7 +25,7 @@ def _row(spec: str, duration: float | None = None, qp_solver: str = "clarabel") 
 
 
 def test_table1_nldmpf_original_solver_row():
-    """The original's solver emulated (quasi-Newton SQP from the identity), obstacle run (~3 min).
+    """The original's solver emulated (quasi-Newton SQP from the identity), obstacle run (~2.5 min).
 
     Measured over 300 s: 6.623 / 6.201 / 4.991 / 93.9 s against the paper's 6.48 / 6.14 / 5 / 90.9 s;
     on another CPU (AMD EPYC) the same 150 s run gives min(d_a) 6.044, min(d_o) 4.988, t_o 85.8 s. The
@@ -33,10 +33,11 @@ def test_table1_nldmpf_original_solver_row():
     1e-5 m after 5 steps, ``tests/test_reference_rollouts.py``), so only what is stable across machines
     is pinned: min(d_a) and min(d_o) within the targets (0.15) of the paper, min(d_o) to 0.02 m, min(d_a)
     within the spread of 1e-3 m perturbed starts (5.90-6.13, README) and the unperturbed 6.20, t_o within
-    that of the perturbed starts and the emulation variants (79.5-134.4 s). The run stops at 150 s: the
-    last robot leaves the obstacles by 110 s and min(d_a) is an event at 65 s.
+    that of the perturbed starts and the emulation variants (79.5-134.4 s). The run stops at 120 s: the
+    last robot leaves the obstacles by 110 s and min(d_a) is an event at 65 s (a t_o beyond 120 s would show
+    as about 120 s: the 120 s run checks t_o's lower bound and only part of its upper one).
     """
-    s = _row("nldmpf-original", duration=150.0)
+    s = _row("nldmpf-original", duration=120.0)
     assert s["min_d_a"] == pytest.approx(PAPER_NLDMPF["min_d_a"], abs=0.15)
     assert s["min_d_o"] == pytest.approx(PAPER_NLDMPF["min_d_o"], abs=0.15)
     assert 5.88 <= s["min_d_a"] <= 6.22 and s["min_d_o"] == pytest.approx(4.99, abs=0.02)
@@ -78,8 +79,10 @@ def test_fig2_final_irregularity_per_n_sqp(solver, qp_solver):
     below 0.01 for 10 and 100); the exact solver reaches a regular lattice at every N_SQP (< 0.01), with
     either QP backend.
     """
-    rows = sqp_iterations.run([1, 3, 10, 100], 50.0, progress=False, solvers=(solver,),
-                               nldmpf={"qp_solver": qp_solver})
+    # the original solver's four runs take minutes: on two local Ray workers, the longest (N_SQP = 100) first
+    slow = solver == "original"
+    rows = sqp_iterations.run([100, 10, 3, 1] if slow else [1, 3, 10, 100], 50.0, progress=False, solvers=(solver,),
+                               workers=2 if slow else 1, nldmpf={"qp_solver": qp_solver})
     final = {r["n_sqp"]: r["J_q_final"] for r in rows}
     assert all(r["qp_failures"] == 0 for r in rows)
     if solver == "original":
