@@ -28,6 +28,12 @@ still closer than d (see the reference notes). ``--transient-skip 0`` keeps ever
 
 ``--shield`` puts every compared policy inside the safety shield (:class:`policies.shield.SafetyShield`,
 docs/safety.md): its rows are named ``shielded:<name>``; ``shielded:SPEC`` shields one policy of a list.
+
+``--nldmpf-actors K`` plays the comparison's NLDMPF rows with the agents split over K Ray actors
+(:class:`experiments.ray_nldmpf.RayNLDMPF`: one barrier per control step, the same results as one process, bit for
+bit), on a local Ray or, with ``--address``, spread over a cluster's nodes::
+
+    python -m experiments.compare --policies nldmpf --qp-solver batched --nldmpf-actors 2 --address HEAD:6379
 """
 
 from __future__ import annotations
@@ -104,14 +110,44 @@ def table_row(name: str, record: EpisodeRecord) -> dict[str, Any]:
 
 def run_policies(specs: list[str], scenario: str, initial_states: str, duration: float | None,
                  transient_skip: float, seed: int, progress: bool, min_separation: float | None = None,
-                 nldmpf: dict[str, Any] | None = None) -> list[tuple[str, EpisodeRecord, Any]]:
+                 nldmpf: dict[str, Any] | None = None, nldmpf_actors: int | None = None,
+                 address: str | None = None) -> list[tuple[str, EpisodeRecord, Any]]:
+    """One episode of each policy. ``nldmpf_actors``: NLDMPF's rows on that many Ray actors (on the cluster at
+    ``address``, else a local Ray; :class:`experiments.ray_nldmpf.RayNLDMPF`)."""
     policies = [make_policy(spec, scenario, nldmpf) for spec in specs]
+    if nldmpf_actors:
+        policies = [on_ray_actors(policy, nldmpf_actors, address) for policy in policies]
     runs = []
     for name, policy in zip(unique_row_names([p.name for p in policies]), policies, strict=True):
         env = make_env(policy, scenario, initial_states, duration, transient_skip, min_separation)
-        record = run_episode(env, policy, seed=seed, progress=progress, desc=name)
+        try:
+            record = run_episode(env, policy, seed=seed, progress=progress, desc=name)
+        finally:
+            _close_ray_actors(policy)  # a row's actors (and the Ray it started) end with its run
         runs.append((name, record, env))  # two models of one algorithm keep separate files
     return runs
+
+
+def on_ray_actors(policy: Any, actors: int, address: str | None = None) -> Any:
+    """An NLDMPF row as the same controller on ``actors`` Ray actors (:class:`experiments.ray_nldmpf.RayNLDMPF`;
+    a shielded one: the policy inside the shield); any other policy as it is."""
+    from experiments.ray_nldmpf import RayNLDMPF
+    from policies.nldmpf import NLDMPF
+    from policies.shield import SafetyShield
+
+    if isinstance(policy, NLDMPF):
+        return RayNLDMPF.from_policy(policy, actors, address)
+    if isinstance(policy, SafetyShield) and isinstance(policy.policy, NLDMPF):
+        policy.policy = RayNLDMPF.from_policy(policy.policy, actors, address)
+    return policy
+
+
+def _close_ray_actors(policy: Any) -> None:
+    from policies.shield import SafetyShield
+
+    inner = policy.policy if isinstance(policy, SafetyShield) else policy
+    if type(inner).__name__ == "RayNLDMPF":  # (experiments.ray_nldmpf imported only when it is used)
+        inner.close()
 
 
 def unique_row_names(names: list[str]) -> list[str]:
@@ -362,6 +398,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="NLDMPF's solver: this project's exact-Hessian SQP (row nldmpf), the original's "
                              "quasi-Newton SQP emulated (row nldmpf-original, ~7 min) or both; default exact")
     add_nldmpf_arguments(parser)
+    parser.add_argument("--nldmpf-actors", type=int, default=None, metavar="K",
+                        help="play the comparison's NLDMPF rows with the agents split over K Ray actors, one barrier "
+                             "per control step, the same results as one process (experiments.ray_nldmpf; a local Ray, "
+                             "or the cluster at --address, the actors spread over its nodes; default: one process)")
     parser.add_argument("--scenario", default="obstacles", choices=sorted(flockenv.SCENARIOS))
     parser.add_argument("--initial-states", default=None, choices=["paper", "random"],
                         help="the single comparison's start (default paper)")
@@ -395,10 +435,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.perturb_seeds is not None and args.perturb is None:
         parser.error("--perturb-seeds counts the starts of a --perturb study; give --perturb SIGMA")
     args.perturb_seeds = 8 if args.perturb_seeds is None else args.perturb_seeds
-    if not study and (args.workers > 1 or args.address is not None):
+    if args.nldmpf_actors is not None:
+        if args.nldmpf_actors < 1:
+            parser.error(f"--nldmpf-actors must be >= 1, got {args.nldmpf_actors}")
+        if study:
+            parser.error("--nldmpf-actors splits the agents of one comparison's NLDMPF run; a --seeds or --perturb "
+                         "study spreads its runs instead (--workers, --address)")
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            parser.error("--nldmpf-actors runs NLDMPF on Ray actors: pip install -e '.[ray]'")
+    if not study and (args.workers > 1 or (args.address is not None and args.nldmpf_actors is None)):
         parser.error("--workers and --address run a --seeds or --perturb study; a single comparison is one run "
                      "per policy")
     args.policies = args.policies or ["nldmpf", "olfati-saber"]
+    if args.nldmpf_actors is not None and not any(
+            split_spec(spec)[1].removeprefix(registry.SHIELD_PREFIX) in ("nldmpf", *registry.NLDMPF_NAMES)
+            for spec in args.policies):
+        parser.error("--nldmpf-actors plays NLDMPF's rows on Ray actors, and --policies has none")
+    if args.nldmpf_actors is not None and (args.qp_solver != "batched" or args.solver != "exact" or any(
+            split_spec(spec)[1].removeprefix(registry.SHIELD_PREFIX) == "nldmpf-original" for spec in args.policies)):
+        parser.error("--nldmpf-actors needs NLDMPF's batched backend (--qp-solver batched, the exact solver): "
+                     "Clarabel's persistent solvers make an agent's solution depend on the QPs its process solved "
+                     "before, so its agents split over processes would not give one process's run")
     args.initial_states = args.initial_states or "paper"
     args.seed = 0 if args.seed is None else args.seed
     check_sweep_arguments(parser, args)
@@ -507,7 +566,8 @@ def main(argv: list[str] | None = None) -> Path:
         print(f"\nresults written to {out.resolve()}")
         return out
     runs = run_policies(specs, args.scenario, args.initial_states, duration, args.transient_skip,
-                        args.seed, progress, args.min_separation, nldmpf_options(args))
+                        args.seed, progress, args.min_separation, nldmpf_options(args), args.nldmpf_actors,
+                        args.address)
     rows = write_comparison(args, runs, out, progress)
     with_paper = args.scenario == "obstacles" and args.initial_states == "paper" and duration is None
     print(f"\nTable 1 ({args.scenario}, initial states: {args.initial_states}, min_d_a skips the first "
@@ -519,6 +579,10 @@ def main(argv: list[str] | None = None) -> Path:
             print(f"{name} (QPs by {stats['qp_solver']}): {stats['mean_sqp_iterations']:.2f} SQP iterations per "
                   f"agent-step, {stats['ms_per_agent_step']:.2f} ms per agent-step, {stats['qp_failures']} QP "
                   f"failures, {stats['fallbacks']} fallbacks")
+        if "actor_nodes" in stats:
+            print(f"{name}: on {stats['actors']} Ray actors on {len(set(stats['actor_nodes']))} node(s), "
+                  f"{1e3 * stats['wall_time_s'] / max(stats['steps'], 1):.1f} ms per control step of which "
+                  f"{1e3 * stats['time_barrier_s'] / max(stats['steps'], 1):.2f} ms the barrier's")
         if "shield_agent_steps" in stats:
             print(f"{name}: the shield changed {stats['shield_active']} and found infeasible "
                   f"{stats['shield_infeasible']} of {stats['shield_agent_steps']} agent-steps' inputs (smallest "

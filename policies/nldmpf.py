@@ -228,13 +228,20 @@ class NLDMPF(FlockingPolicy):
             s["time_other_s"] = s["wall_time_s"] - sum(s[f"time_{p}_s"] for p in PHASES if p != "other")
         return s
 
-    def act_batch(self, observations: dict[str, np.ndarray], agents: list[str] | None = None) -> np.ndarray:
+    def act_batch(self, observations: dict[str, np.ndarray], agents: list[str] | None = None,
+                  broadcast: Broadcast | None = None) -> np.ndarray:
         """u*_{i,k|k} (N, m) of the agents ``agents`` (Algorithm 1, lines 2-11) from their local observations as
         columns, committing their plans U*_{i,k}.
 
         Nothing of the plan's first input is used again (the warm start and the plans neighbours receive are
         shifted, eq. 4), so the controller's next step depends on the state reached, not on which input was
-        applied: a DAgger student may drive while NLDMPF labels every step (``experiments.distill``)."""
+        applied: a DAgger student may drive while NLDMPF labels every step (``experiments.distill``).
+
+        ``broadcast``: this controller solves the problems of ``agents`` only, a part of the swarm whose every
+        live agent sends what the :class:`Broadcast` holds (the other parts solved elsewhere, e.g. by Ray actors:
+        ``experiments.ray_nldmpf``); ``agents`` may then be empty. The network delivers the whole swarm's messages
+        and each agent's problem is padded as in the swarm's batch, so that its input and plan are those of one
+        controller acting for every live agent, bit for bit (None, the default: ``agents`` are the swarm)."""
         self._check_bound()
         start = time.perf_counter()
         agents = self._rows(agents, len(observations["state"]))
@@ -243,12 +250,18 @@ class NLDMPF(FlockingPolicy):
         if not np.all(np.isfinite(states)):
             bad = [agents[i] for i in np.flatnonzero(~np.all(np.isfinite(states), axis=1))]
             raise ValueError(f"non-finite state in the observation of {bad}")
+        swarm, swarm_states, widths = (idx, states, None) if broadcast is None else self._take_broadcast(broadcast)
         # Algorithm 1, lines 2-3: send x_{i,k} and U*_{i,k-1}; receive the neighbours'
         self._sent_plans[self.k] = self.plans.copy()
-        receivers, senders, sent = self.network.deliver(idx, self.model.position(states), self.k)
-        self.received.update(idx[receivers], senders, sent)
+        receivers, senders, sent = self.network.deliver(swarm, self.model.position(swarm_states), self.k)
+        self.received.update(swarm[receivers], senders, sent)
+        if broadcast is not None and not len(idx):  # a part without live agents this step: its messages, the step
+            self._forget_old_messages()
+            self.k += 1
+            self.info = {}
+            return np.zeros((0, self.model.input_dim))
         delivered = time.perf_counter()
-        probs = self._local_problems(idx, observations, states)
+        probs = self._local_problems(idx, observations, states, swarm, swarm_states, widths)
         # warm start: own previous plan shifted by one step, zero appended
         U_ws = _shift(self.plans[idx])
         start_it = self.problem.warm_start(probs, U_ws, self.config.sqp.slack_start)
@@ -277,16 +290,42 @@ class NLDMPF(FlockingPolicy):
                      for r, a in enumerate(agents)}
         return U[:, 0].copy()  # line 11: apply u*_k
 
-    def _local_problems(self, idx: np.ndarray, obs: dict[str, np.ndarray], states: np.ndarray) -> LocalProblems:
+    def _take_broadcast(self, broadcast: Broadcast) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        """The swarm's ids, states and padded widths of a :class:`Broadcast`, checked; its plans become this
+        controller's U*_{j,k-1}."""
+        if not isinstance(broadcast, Broadcast):
+            raise TypeError(f"broadcast must be a Broadcast, got {type(broadcast).__name__}")
+        if broadcast.step != self.k:
+            raise ValueError(f"a broadcast of control step {broadcast.step} to a controller at step {self.k}")
+        swarm = np.array([self.index[a] for a in self._rows(broadcast.agents, len(broadcast.states))],
+                         dtype=np.int64)
+        if np.shape(broadcast.plans) != self.plans.shape:
+            raise ValueError(f"broadcast plans of shape {np.shape(broadcast.plans)}, expected {self.plans.shape}")
+        self.plans[:] = broadcast.plans
+        return swarm, np.asarray(broadcast.states, dtype=float), tuple(broadcast.widths)
+
+    def _forget_old_messages(self) -> None:
+        """Drop the plans and messages older than ``max_plan_age`` steps (never used again)."""
+        oldest = self.k - self.config.max_plan_age
+        self._sent_plans = {s: p for s, p in self._sent_plans.items() if s >= oldest}
+        self.received.forget_before(oldest)
+
+    def _local_problems(self, idx: np.ndarray, obs: dict[str, np.ndarray], states: np.ndarray,
+                        swarm: np.ndarray | None = None, swarm_states: np.ndarray | None = None,
+                        widths: tuple[int, int] | None = None) -> LocalProblems:
         """Each agent's NLP data from its own observation (columns) and the messages received (eqs. 4-5, 17-18,
-        21-23)."""
+        21-23). ``swarm``, ``swarm_states``: the ids and states of every sender (default: ``idx``, ``states``);
+        ``widths``: pad to these neighbour and obstacle counts (default: the batch's largest)."""
         H, n, m = self.config.horizon, self.model.state_dim, self.model.input_dim
         B = len(idx)
-        nb_ids, nb_mask, sensed = _compact(obs["neighbour_ids"], obs["neighbour_mask"], obs["neighbour_states"])
+        swarm, swarm_states = (idx, states) if swarm is None else (swarm, swarm_states)
+        nb_width, beta_width = (None, None) if widths is None else widths
+        nb_ids, nb_mask, sensed = _compact(obs["neighbour_ids"], obs["neighbour_mask"], obs["neighbour_states"],
+                                           nb_width)
         if not neighbours_known(self.config.startup, self.k):  # the original start-up: controllers run before
             nb_ids, nb_mask, sensed = nb_ids[:, :0], nb_mask[:, :0], sensed[:, :0]  # the first messages arrive
         V = nb_ids.shape[1]
-        _, beta_mask, beta = _compact(obs["beta_points"][..., 0], obs["beta_mask"], obs["beta_points"])
+        _, beta_mask, beta = _compact(obs["beta_points"][..., 0], obs["beta_mask"], obs["beta_points"], beta_width)
         beta = np.where(beta_mask[..., None], beta, 0.0)
         rows, cols = np.nonzero(nb_mask)
         senders = nb_ids[rows, cols].astype(np.int64)
@@ -296,15 +335,13 @@ class NLDMPF(FlockingPolicy):
         nb_plan = np.zeros((B, V, H, m))  # already shifted (eq. 4)
         now = age == 0  # this step's message: x_{j,k} and U*_{j,k-1} (Algorithm 1, line 3)
         row_of = np.full(len(self.agents), -1, dtype=np.int64)
-        row_of[idx] = np.arange(B)
-        nb_x0[rows, cols] = np.where(now[:, None], states[row_of[senders]], sensed[rows, cols])
+        row_of[swarm] = np.arange(len(swarm))
+        nb_x0[rows, cols] = np.where(now[:, None], swarm_states[row_of[senders]], sensed[rows, cols])
         # lost or late: the sensed state and the last plan shifted by its age, or none beyond max_plan_age
         for s in np.unique(sent[(age <= self.config.max_plan_age) & (sent >= 0)]):
             pick = sent == s
             nb_plan[rows[pick], cols[pick]] = _shift(self._sent_plans[int(s)][senders[pick]], 1 + self.k - int(s))
-        oldest = self.k - self.config.max_plan_age
-        self._sent_plans = {s: p for s, p in self._sent_plans.items() if s >= oldest}
-        self.received.forget_before(oldest)
+        self._forget_old_messages()
         # eq. 5: simulate the shifted plans from the neighbours' states
         nb_pred = rollout(self.model, nb_x0, nb_plan) if V else np.zeros((B, 0, H, n))
         has_ref = np.asarray(obs["target_mask"]).reshape(B, -1)[:, 0].astype(bool)
@@ -324,14 +361,42 @@ class NLDMPF(FlockingPolicy):
         return LocalProblems(x0, nb_pred, nb_mask, beta, beta_mask, x_ref, has_ref)
 
 
-def _compact(ids: np.ndarray, masks: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per row the valid entries first, in their order, cut to the largest count: (ids, mask, values)."""
+def _compact(ids: np.ndarray, masks: np.ndarray, values: np.ndarray, width: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row the valid entries first, in their order, cut to the largest count (or to ``width``, at least that):
+    (ids, mask, values)."""
     ids, masks, values = np.asarray(ids), np.asarray(masks).astype(bool), np.asarray(values)
-    width = int(masks.sum(axis=1).max(initial=0))
+    width = int(masks.sum(axis=1).max(initial=0)) if width is None else int(width)
     order = np.argsort(~masks, axis=1, kind="stable")[:, :width]
     take = np.take_along_axis
     return (take(ids, order, axis=1), take(masks, order, axis=1),
             take(values, order.reshape(order.shape + (1,) * (values.ndim - 2)), axis=1))
+
+
+def batch_widths(observations: dict[str, np.ndarray]) -> tuple[int, int]:
+    """The largest neighbour and beta-agent counts of a batch of local observations (columns): the widths to which
+    NLDMPF pads its agents' problems (a :class:`Broadcast`'s ``widths``)."""
+    return tuple(int(np.asarray(observations[key]).astype(bool).sum(axis=1).max(initial=0))
+                 for key in ("neighbour_mask", "beta_mask"))
+
+
+@dataclass(frozen=True)
+class Broadcast:
+    """What every live agent of a swarm sends at control step ``step`` (Algorithm 1, line 2), handed to a controller
+    that solves only some of their problems (:meth:`NLDMPF.act_batch`'s ``broadcast``)."""
+
+    step: int
+    """The control step k (checked against the controller's)."""
+    agents: list[str]
+    """Every live agent, in the order one controller of the whole swarm would act for them."""
+    states: np.ndarray
+    """(len(agents), n): their states x_{j,k} (their observations' ``state``)."""
+    plans: np.ndarray
+    """(N, H, m): the plans U*_{j,k-1} every agent of the env committed at its last step (zeros before the first),
+    as :meth:`NLDMPF.plans_of` of every agent gives them."""
+    widths: tuple[int, int]
+    """The swarm batch's largest neighbour and beta-agent counts (:func:`batch_widths`), to which each agent's problem
+    is padded as in one controller of the whole swarm (its arrays then are that controller's)."""
 
 
 class MessageStore:

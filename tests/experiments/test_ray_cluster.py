@@ -1,9 +1,10 @@
 """A real Ray cluster on this machine, as docs/sweeps.md sets one up: a head (at this machine's IP) and a second node
 (at 127.0.0.2), started with ``ray start``, one CPU each, Ray 2.60's token authentication on (a token of the test's
 own), free ports and a temp folder of their own; ``compare --seeds`` on it with ``--address``; the second node killed
-in the middle of a sweep; the one-line errors of an address Ray cannot use. Every process the test starts is stopped
-at the end by its process group or by a mark in its environment (never ``ray stop``, which stops every Ray on the
-machine).
+in the middle of a sweep; NLDMPF on two Ray actors, one per node (``compare --nldmpf-actors 2 --address``),
+bit-identical to one process; the one-line errors of an address Ray cannot use. Every process the test starts is
+stopped at the end by its process group or by a mark in its environment (never ``ray stop``, which stops every Ray on
+the machine).
 """
 
 from __future__ import annotations
@@ -189,6 +190,34 @@ def _finish(proc: subprocess.Popen) -> str:
     _, err = proc.communicate(timeout=TIMEOUT_S)
     assert proc.returncode == 0, err[-3000:]
     return err
+
+
+def test_nldmpf_on_two_actors_one_per_node_is_one_process_run_bit_for_bit(cluster, tmp_path):
+    """``compare --nldmpf-actors 2 --address``: NLDMPF's agents split over two Ray actors, one on each node (before
+    the test below kills the second node); the trajectory and counters of NLDMPF in this process, bit for bit."""
+    import numpy as np
+
+    from experiments import compare
+    from policies.rollout import run_episode
+
+    out = tmp_path / "out"
+    argv = ["-m", "experiments.compare", "--policies", "nldmpf", "--qp-solver", "batched", "--nldmpf-actors", "2",
+            "--address", cluster.address, "--duration", "6", "--no-progress", "--out", str(out)]
+    done = subprocess.run([sys.executable, *argv], env=cluster.env, cwd=ROOT, capture_output=True, text=True,
+                          timeout=TIMEOUT_S)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "nldmpf: on 2 Ray actors on 2 node(s)" in done.stdout
+    stats = json.loads((out / "diagnostics.json").read_text())["nldmpf"]["policy_stats"]
+    assert len(set(stats["actor_nodes"])) == 2 and stats["actors"] == 2 and stats["steps"] == 20
+    policy = compare.make_policy("nldmpf", "obstacles", {"qp_solver": "batched"})
+    record = run_episode(compare.make_env(policy, "obstacles", "paper", 6.0, 5.0), policy, seed=0, progress=False)
+    remote = np.load(out / "trajectory_nldmpf.npz")
+    np.testing.assert_array_equal(remote["states"], record.states[:-1])
+    np.testing.assert_array_equal(remote["final_state"], record.states[-1])
+    np.testing.assert_array_equal(remote["actions"], record.actions)
+    one = record.policy_stats
+    assert {k: stats[k] for k in ("agent_steps", "sqp_iterations", "qp_failures", "fallbacks", "converged")} == {
+        k: one[k] for k in ("agent_steps", "sqp_iterations", "qp_failures", "fallbacks", "converged")}
 
 
 def test_a_sweep_on_a_two_node_cluster_gives_the_local_results_and_survives_a_lost_node(local_sweep, cluster,
