@@ -51,6 +51,11 @@ INFO_MODES = ("full", "minimal", "verbose")
 (full plus the neighbours' names; ``FlockingEnv`` only: a batched env's rows carry numbers)."""
 
 
+SMALL_INFO_ROWS = 16
+"""Up to this many info rows, :meth:`SwarmCore.info_rows` fills them row by row, beyond it key by key (the same
+dicts; ``python -m experiments.benchmark env``: each way is the faster one on its side, key by key a third
+faster at 100 rows)."""
+
 _ONE_FLAG = {flag: np.full(1, flag) for flag in (False, True)}
 """(1,) bool arrays, read-only: a single swarm's episode ends."""
 for _flag in _ONE_FLAG.values():
@@ -382,6 +387,11 @@ class SwarmCore:
         # per-row entries from Python lists (indexing numpy arrays element by element is slow at large N)
         columns = [nbrs.degree.tolist(), saturated.tolist(), self.saturation_count.tolist(), *terms.tolist()]
         rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
+        if len(rows) <= SMALL_INFO_ROWS:  # row by row (the same dicts; measured faster for a few rows)
+            for info, row in zip(rows, zip(*columns, strict=True), strict=True):
+                for key, value in zip(ROW_INFO_KEYS, row, strict=True):
+                    info[key] = value
+            return rows
         for key, column in zip(ROW_INFO_KEYS, columns, strict=True):  # one entry per key: the columns above
             for info, value in zip(rows, column, strict=True):
                 info[key] = value
