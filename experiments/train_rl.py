@@ -21,6 +21,15 @@ experiments.compare --policies nldmpf olfati-saber OUT/model.zip``.
 ends, and ``OUT/learning_curves.csv``/``.png`` give the evaluations' mean and spread over the seeds
 (:mod:`experiments.learning_curves`), ``OUT/seeds.csv`` each seed's final numbers.
 
+``--shield`` trains inside the safety shield (:class:`policies.shield.ShieldedVecEnv`, docs/safety.md): the env applies
+the shield's filtered input (the proposed action and the correction in the step infos; ``shield/*`` in
+``progress.csv``), ``--shield-penalty W`` subtracts W |applied - proposed|^2 from each robot's reward; ``eval.csv`` and
+the final comparison evaluate the policy inside the shield (``config.json``'s ``training.final_eval_unshielded``
+and ``final_comparison.learned_unshielded``: without it). Evaluate the model inside the shield with ``python -m
+experiments.compare --policies shielded:OUT/model.zip``::
+
+    python -m experiments.train_rl --scenario obstacles --shield --scenario-options min_separation=2 --out runs/sppo
+
 ``--curriculum`` trains on smaller swarms first (``--curriculum-agents``, in a box scaled to keep
 the robots' density, with as many env copies as keep ``B * N`` rows), then on the full N.
 """
@@ -36,7 +45,7 @@ import re
 import textwrap
 import types
 import typing
-from dataclasses import asdict, fields, replace
+from dataclasses import fields, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -142,7 +151,7 @@ def train_seeds(cfg: TrainConfig, seeds: list[int], out: Path, workers: int = 1,
                 resume: bool = False) -> list[dict[str, Any]]:
     """:func:`train_seed` for every seed (``cfg`` with that seed, as a sweep kept in ``OUT/runs``), then
     ``OUT/learning_curves.csv``/``.png`` (with evaluations) and ``OUT/seeds.csv``; the seeds' results."""
-    runs = [Run(f"seed_{seed}", {"config": asdict(replace(cfg, seed=seed, progress=False))}) for seed in seeds]
+    runs = [Run(f"seed_{seed}", {"config": replace(cfg, seed=seed, progress=False).record()}) for seed in seeds]
     results = run_sweep(partial(train_seed, root=str(out)), runs, out / "runs", workers=workers, address=address,
                         resume=resume, progress=cfg.progress, desc="training seeds")
     if all(result["eval"] for result in results):

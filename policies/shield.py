@@ -4,8 +4,10 @@
 zero or random policy) and replaces each robot's input by the one closest to it that keeps a control barrier
 function of every sensed neighbour and obstacle nonnegative, under the input bounds; :class:`ShieldedEnv` applies
 the same filter to the actions proposed to a PettingZoo env (e.g. PPO trained inside the shield) and reports the
-proposal and the correction in the infos. The construction, its guarantee and what it does not cover are in
-``docs/safety.md``; equation numbers "(S n)" are that page's, "eq. 30" the paper's (the plant, forward Euler).
+proposal and the correction in the infos; :class:`ShieldedVecEnv` does it to every swarm of a
+:class:`~flockenv.vector.BatchedFlockingEnv` (SB3's ``VecEnv``, what ``train_rl --shield`` trains in). The
+construction, its guarantee and what it does not cover are in ``docs/safety.md``; equation numbers "(S n)" are that
+page's, "eq. 30" the paper's (the plant, forward Euler).
 
 The barrier is built from a backup controller, maximal braking, whose every future position is bounded in closed
 form (the braking-distance idea of Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free
@@ -63,6 +65,9 @@ ENV_INFO_KEYS = ("shield_active", "shield_infeasible", "shield_proposed_force", 
                  "shield_correction_force", "shield_correction_torque")
 """What :class:`ShieldedEnv` adds to every agent's info (at reset too, zeros): the action proposed and the
 correction the shield added to it (applied = proposed + correction), as numbers."""
+PENALTY_INFO_KEY = "shield_penalty"
+"""With a ``correction_penalty`` w > 0, each agent's info also holds the penalty subtracted from its reward this step,
+w |applied - proposed|^2 (:class:`ShieldedEnv`, :class:`ShieldedVecEnv`)."""
 
 
 @dataclass(frozen=True)
@@ -636,6 +641,8 @@ class ShieldedEnv(BaseParallelWrapper):
     true states (:func:`sensed_columns`, noise-free), filters the proposed actions (S7)-(S8) and steps the env with
     the result. Each agent's info gains :data:`ENV_INFO_KEYS` (the proposal and the correction, applied =
     proposed + correction; zeros at reset), so that a learner can penalise or imitate the correction.
+    ``correction_penalty`` w (default 0: the env's rewards unchanged) subtracts w |applied - proposed|^2 (force and
+    torque, [N^2]) from each agent's reward and reports it as ``info["shield_penalty"]``.
 
     >>> import flockenv
     >>> env = ShieldedEnv(flockenv.parallel_env(scenario="obstacles", initial_states="paper"))
@@ -646,8 +653,10 @@ class ShieldedEnv(BaseParallelWrapper):
     ['shield_active', 'shield_correction_force']
     """
 
-    def __init__(self, env: Any, config: ShieldConfig | None = None) -> None:
+    def __init__(self, env: Any, config: ShieldConfig | None = None, correction_penalty: float = 0.0) -> None:
         super().__init__(env)
+        self.correction_penalty = real("correction_penalty", correction_penalty, nonnegative=True)
+        """w [1/N^2]: reward -= w |applied - proposed|^2 per agent-step (0: none)."""
         base = env.unwrapped
         if not isinstance(getattr(base, "settings", None), SwarmSettings):
             raise TypeError(f"ShieldedEnv wraps a flocking env, got {type(base).__name__}")
@@ -700,6 +709,13 @@ class ShieldedEnv(BaseParallelWrapper):
         self.last_proposed, self.last_correction = proposed, correction
         observations, rewards, terminations, truncations, infos = self.env.step(
             dict(zip(agents, result.u, strict=True)))
+        if self.correction_penalty > 0:
+            penalty = self.correction_penalty * np.einsum("ij,ij->i", correction, correction)
+            for r, agent in enumerate(agents):
+                if agent in rewards:
+                    rewards[agent] = rewards[agent] - float(penalty[r])
+                if agent in infos:
+                    infos[agent][PENALTY_INFO_KEY] = float(penalty[r])
         for r, agent in enumerate(agents):
             if agent in infos:
                 infos[agent].update({"shield_active": bool(result.active[r]),
@@ -713,3 +729,178 @@ class ShieldedEnv(BaseParallelWrapper):
     def stats(self) -> dict[str, Any]:
         """The shield's counters since the last reset (:meth:`ShieldStats.as_dict`)."""
         return self._stats.as_dict()
+
+
+# ---------------------------------------------------------------- the VecEnv wrapper (SB3)
+
+_VEC_ZEROS = {"shield_active": False, "shield_infeasible": False, "shield_proposed_force": 0.0,
+              "shield_proposed_torque": 0.0, "shield_correction_force": 0.0, "shield_correction_torque": 0.0}
+
+
+def _shielded_vec_env_class() -> type:
+    """Builds :class:`ShieldedVecEnv` on first use: it subclasses SB3's ``VecEnvWrapper``, and importing
+    stable-baselines3 (and torch) with this module would cost every user of the shield that import."""
+    try:
+        from stable_baselines3.common.vec_env import VecEnvWrapper
+    except ImportError:  # pragma: no cover - exercised only without the "rl" extra
+        raise ImportError("ShieldedVecEnv needs stable-baselines3: pip install -e '.[rl]'") from None
+    from flockenv.vector import BatchedFlockingEnv
+
+    class ShieldedVecEnv(VecEnvWrapper):
+        """A :class:`~flockenv.vector.BatchedFlockingEnv` (B swarms of N robots, one SB3 ``VecEnv`` row per robot)
+        whose every proposed action passes the shield before it is applied: :class:`ShieldedEnv` for SB3.
+
+        Each swarm is filtered by itself, decentralised, exactly as :class:`ShieldedEnv` filters one env: every
+        robot senses the robots of its own swarm within r_c and the obstacles within r_beta from the true states
+        (:func:`sensed_columns`, noise-free), and one call of the compiled filter (S7)-(S8) gives all B N inputs
+        (the swarms' sensed slots padded to one width; an unsensed slot changes nothing). Swarm b's applied inputs
+        are those of a :class:`ShieldedEnv` around the ``FlockingEnv`` the batched env's swarm b equals (seed
+        s + b, the same proposals), bit for bit. Observations, dones and spaces are the wrapped env's; each row's
+        info gains :data:`ENV_INFO_KEYS` every step (the proposal and the correction, applied = proposed +
+        correction; ``reset_infos`` hold zeros), and at an episode end its ``info["episode"]`` also holds
+        ``shield_active`` (the robot's steps the shield changed in that episode) and ``shield_correction_sq``
+        (the sum of |applied - proposed|^2 over them, [N^2]).
+
+        ``correction_penalty`` w (default 0: the rewards are the wrapped env's, bit for bit) subtracts
+        w |applied - proposed|^2 from each row's reward (so that the policy learns to need the shield less),
+        reported as ``info["shield_penalty"]``; the ``episode`` return ``r`` stays the task's (without it).
+        SB3 clips an algorithm's actions to the action box before stepping, so the correction is then the shield's
+        own change of the force (the torque passes unchanged).
+
+        >>> from flockenv.vector import BatchedFlockingEnv
+        >>> venv = ShieldedVecEnv(BatchedFlockingEnv(n_envs=2, scenario="obstacles", initial_states="random",
+        ...                                          min_separation=2.0, seed=0))
+        >>> obs = venv.reset()
+        >>> obs, rewards, dones, infos = venv.step(venv.sample_actions())
+        >>> venv.last_applied.shape, sorted(infos[0])[:2]
+        ((40, 2), ['shield_active', 'shield_correction_force'])
+        """
+
+        def __init__(self, venv: Any, config: ShieldConfig | None = None, correction_penalty: float = 0.0) -> None:
+            if not isinstance(venv, BatchedFlockingEnv):
+                raise TypeError(f"ShieldedVecEnv wraps a flockenv.vector.BatchedFlockingEnv, got {type(venv).__name__}"
+                                " (for a PettingZoo env: ShieldedEnv)")
+            if config is not None and not isinstance(config, ShieldConfig):
+                raise TypeError(f"config must be a ShieldConfig, got {type(config).__name__}")
+            self.config = config if config is not None else ShieldConfig()
+            self.correction_penalty = real("correction_penalty", correction_penalty, nonnegative=True)
+            """w [1/N^2]: reward -= w |applied - proposed|^2 per robot-step (0: none)."""
+            self.plant = ShieldModel.of(venv.settings)
+            self.plant.reach(self.config)
+            if venv.settings.actuator_noise > 0:
+                warnings.warn("actuator noise is added after the shield: its guarantee (docs/safety.md) does not hold",
+                              stacklevel=2)
+            super().__init__(venv)
+            self.n_swarms, self.n_agents = int(venv.n_swarms), int(venv.n_agents)
+            self._stats = ShieldStats()
+            self._correction_sq = 0.0
+            self._episode_active = np.zeros(self.num_envs, dtype=np.int64)
+            self._episode_sq = np.zeros(self.num_envs)
+            self._pending: ShieldResult | None = None
+            self.last_proposed: np.ndarray | None = None
+            """(B N, 2) the actions proposed at the last step (float64, as the env checked them)."""
+            self.last_applied: np.ndarray | None = None
+            """(B N, 2) the inputs the shield applied at the last step."""
+            self.last_correction: np.ndarray | None = None
+            """(B N, 2) applied - proposed at the last step."""
+            self.last_result: ShieldResult | None = None
+            """The filter's result of the last step, all B N rows (:class:`ShieldResult`)."""
+            self.reset_infos = [dict(_VEC_ZEROS) for _ in range(self.num_envs)]
+
+        def reset(self) -> Any:
+            observations = self.venv.reset()
+            self._stats = ShieldStats()
+            self._correction_sq = 0.0
+            self._episode_active[:] = 0
+            self._episode_sq[:] = 0.0
+            self.last_proposed = self.last_applied = self.last_correction = self.last_result = None
+            self.reset_infos = [{**info, **_VEC_ZEROS} for info in self.venv.reset_infos]
+            return observations
+
+        def sensed(self) -> dict[str, np.ndarray]:
+            """What every robot senses now, the columns of :func:`sensed_columns` for all B N rows (swarm b's robots
+            sense only their own swarm; neighbour slots padded to the widest swarm's, unsensed)."""
+            states = self.venv.states  # (B, N, 5)
+            settings, N = self.venv.settings, self.n_agents
+            per_swarm = [sensed_columns(states[b], settings) for b in range(self.n_swarms)]
+            if len(per_swarm) == 1:
+                return per_swarm[0]
+            width = max(c["neighbour_states"].shape[1] for c in per_swarm)
+            nb_x = np.zeros((self.num_envs, width, states.shape[2]))
+            nb_mask = np.zeros((self.num_envs, width), dtype=bool)
+            for b, c in enumerate(per_swarm):
+                k = c["neighbour_states"].shape[1]
+                nb_x[b * N:(b + 1) * N, :k] = c["neighbour_states"]
+                nb_mask[b * N:(b + 1) * N, :k] = c["neighbour_mask"]
+            return {"state": states.reshape(self.num_envs, -1), "neighbour_states": nb_x, "neighbour_mask": nb_mask,
+                    "beta_points": np.concatenate([c["beta_points"] for c in per_swarm]),
+                    "beta_mask": np.concatenate([c["beta_mask"] for c in per_swarm])}
+
+        def step_async(self, actions: np.ndarray) -> None:
+            if not self.venv._started:
+                raise RuntimeError("step() before reset(); call reset() first")
+            proposed = self.venv._action_array(actions)  # (B N, 2) float64; ValueError naming the row
+            sensed = self.sensed()
+            t0 = time.perf_counter()
+            result = filter_inputs(sensed["state"], sensed["neighbour_states"], sensed["neighbour_mask"],
+                                   sensed["beta_points"], sensed["beta_mask"], proposed, self.plant, self.config)
+            self._stats.add(result, proposed, time.perf_counter() - t0)
+            self.last_proposed, self.last_applied, self.last_result = proposed, result.u, result
+            self.last_correction = result.u - proposed
+            self._pending = result
+            self.venv.step_async(result.u)
+
+        def step_wait(self) -> Any:
+            if self._pending is None:
+                raise RuntimeError("step_wait() without step_async()")
+            result, self._pending = self._pending, None
+            observations, rewards, dones, infos = self.venv.step_wait()
+            proposed, correction = self.last_proposed, self.last_correction
+            sq = np.einsum("ij,ij->i", correction, correction)
+            self._correction_sq += float(sq.sum())
+            self._episode_active += result.active
+            self._episode_sq += sq
+            penalty = None
+            if self.correction_penalty > 0:
+                penalty = self.correction_penalty * sq
+                rewards = (self.venv.last_rewards - penalty).astype(np.float32)
+            columns = zip(result.active.tolist(), result.infeasible.tolist(), proposed[:, 0].tolist(),
+                          proposed[:, 1].tolist(), correction[:, 0].tolist(), correction[:, 1].tolist(), strict=True)
+            for info, (act, inf, pf, pt, cf, ct) in zip(infos, columns, strict=True):
+                info.update({"shield_active": act, "shield_infeasible": inf, "shield_proposed_force": pf,
+                             "shield_proposed_torque": pt, "shield_correction_force": cf,
+                             "shield_correction_torque": ct})
+            if penalty is not None:
+                for info, value in zip(infos, penalty.tolist(), strict=True):
+                    info[PENALTY_INFO_KEY] = value
+            if dones.any():
+                for r in np.flatnonzero(dones).tolist():
+                    episode = infos[r].get("episode")
+                    if episode is not None:
+                        episode["shield_active"] = int(self._episode_active[r])
+                        episode["shield_correction_sq"] = float(self._episode_sq[r])
+                    self.reset_infos[r] = {**self.venv.reset_infos[r], **_VEC_ZEROS}
+                self._episode_active[dones] = 0
+                self._episode_sq[dones] = 0.0
+            return observations, rewards, dones, infos
+
+        def stats(self) -> dict[str, Any]:
+            """The shield's counters since the last reset (:meth:`ShieldStats.as_dict`, over all B N rows) and
+            ``shield_correction_sq_mean``, the mean |applied - proposed|^2 per robot-step [N^2]."""
+            out = self._stats.as_dict()
+            steps = self._stats.agent_steps
+            out["shield_correction_sq_mean"] = self._correction_sq / steps if steps else 0.0
+            return out
+
+    ShieldedVecEnv.__module__ = __name__
+    ShieldedVecEnv.__qualname__ = "ShieldedVecEnv"
+    return ShieldedVecEnv
+
+
+def __getattr__(name: str) -> Any:
+    """``ShieldedVecEnv``, built on first use (:func:`_shielded_vec_env_class`: SB3 is imported only then)."""
+    if name == "ShieldedVecEnv":
+        cls = _shielded_vec_env_class()
+        globals()[name] = cls
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

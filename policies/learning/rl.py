@@ -3,7 +3,9 @@
 Every robot of B env copies is one row of the training VecEnv, a :class:`~flockenv.vector.BatchedFlockingEnv`
 (the swarm core's SB3 adapter, which steps all copies at once with every option of the env), so one network acts
 for all robots. Observations (and rewards, for learning only) are normalised with ``VecNormalize``. PPO can start
-from a distilled student (``TrainConfig.init_student``: its actor, network shape and observation statistics).
+from a distilled student (``TrainConfig.init_student``: its actor, network shape and observation statistics). With
+``TrainConfig.shield`` the policy learns inside the safety shield (:class:`policies.shield.ShieldedVecEnv`: the env
+applies the filtered input; the evaluations run the policy inside the shield too, the final one also without it).
 :func:`train` writes ``model.zip``, ``vecnormalize.pkl``, ``config.json``, ``progress.csv``, ``eval.csv``,
 ``best_model.zip`` and ``checkpoints/`` into a folder::
 
@@ -116,6 +118,13 @@ class TrainConfig:
     critic_warmup: int = 0
     """Robot-steps at the start during which only the critic learns (the actor is frozen): with
     ``init_student``, a fresh critic's first advantages would otherwise undo the student."""
+    shield: bool = False
+    """Train inside the safety shield (policies.shield.ShieldedVecEnv, default ShieldConfig, docs/safety.md): the
+    env applies the filtered input, the proposed action and the correction are in the step infos; the evaluations
+    (eval.csv, the final comparison) run the policy inside the shield, the final evaluation also without it."""
+    shield_penalty: float = 0.0
+    """With shield: W in reward -= W |applied - proposed|^2 per robot-step (force and torque [N^2]), so that the
+    policy learns to need the correction less (0: none; the evaluations report the task reward without it)."""
 
     def __post_init__(self) -> None:
         choice("scenario", self.scenario, tuple(flockenv.SCENARIOS))
@@ -141,6 +150,10 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and not (isinstance(value, str) and value):
                 raise ValueError(f"{name} must be None or a non-empty string, got {value!r}")
+        self.shield = boolean("shield", self.shield)
+        self.shield_penalty = real("shield_penalty", self.shield_penalty, nonnegative=True)
+        if self.shield_penalty and not self.shield:
+            raise ValueError(f"shield_penalty={self.shield_penalty} penalises the shield's correction: needs shield")
         if self.critic_warmup and self.algo != "ppo":
             raise ValueError(f"critic_warmup needs algo 'ppo', got critic_warmup={self.critic_warmup} with "
                              f"algo {self.algo!r}")
@@ -172,6 +185,31 @@ class TrainConfig:
             raise ValueError(f"scenario_options: {err}") from None
         if self.init_student is not None:
             self.net_arch = list(self.student()[1].net_arch)  # checked now, before any training; its shape
+        if self.shield:
+            self.shield_config()
+
+    def shield_config(self) -> Any:
+        """The :class:`policies.shield.ShieldConfig` of training and evaluation (None without ``shield``), checked
+        against the env (unicycles; sensing ranges that leave room for the safety distance)."""
+        if not self.shield:
+            return None
+        from policies.shield import ShieldConfig, ShieldModel
+
+        config = ShieldConfig()
+        try:
+            ShieldModel.of(settings.make_settings(**self.env_kwargs())).reach(config)
+        except ValueError as err:
+            raise ValueError(f"shield: {err}") from None
+        return config
+
+    def record(self) -> dict[str, Any]:
+        """The fields as a dict (``config.json``, a sweep's run settings); ``shield`` and ``shield_penalty`` only
+        when the shield is used, so that a run without it records what it did before they existed."""
+        out = asdict(self)
+        if not self.shield:
+            for name in ("shield", "shield_penalty"):
+                out.pop(name)
+        return out
 
     def student(self) -> tuple[Any, Any, Any, dict[str, Any]] | None:
         """The ``init_student`` (:func:`policies.student.read_student`), checked against these settings; None
@@ -319,10 +357,52 @@ class EpisodeMetricsCallback(BaseCallback):
         return True
 
 
+class ShieldMetricsCallback(BaseCallback):
+    """Logs, per rollout, what the shield did in training (``shield/active``: the share of robot-steps whose input it
+    changed; ``shield/infeasible``: robot-steps of maximal braking, (S8); ``shield/correction_rms`` [N]), from the
+    counters of the training env's :class:`policies.shield.ShieldedVecEnv`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._last: tuple[Any, int, int, int, float] | None = None
+
+    def _shielded(self) -> Any:
+        venv = self.training_env
+        while venv is not None and not hasattr(venv, "last_correction"):
+            venv = getattr(venv, "venv", None)
+        return venv
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        venv = self._shielded()
+        if venv is None:
+            return
+        stats = venv.stats()
+        now = (venv, stats["shield_agent_steps"], stats["shield_active"], stats["shield_infeasible"],
+               stats["shield_correction_sq_mean"] * stats["shield_agent_steps"])
+        last = self._last if self._last is not None and self._last[0] is venv else (venv, 0, 0, 0, 0.0)
+        steps = now[1] - last[1]
+        if steps > 0:
+            self.logger.record("shield/active", (now[2] - last[2]) / steps)
+            self.logger.record("shield/infeasible", now[3] - last[3])
+            self.logger.record("shield/correction_rms", math.sqrt(max(now[4] - last[4], 0.0) / steps))
+        self._last = now
+
+
 def evaluate_sb3(model: Any, normalizer: VecNormalize | None, env_kwargs: dict[str, Any], episodes: int,
-                 seed: int) -> dict[str, float]:
-    """Deterministic episodes of ``model`` on one env copy; means of the paper's metrics over episodes."""
+                 seed: int, shield: Any = None) -> dict[str, float]:
+    """Deterministic episodes of ``model`` on one env copy; means of the paper's metrics over episodes. With
+    ``shield`` (a :class:`policies.shield.ShieldConfig`) the policy acts inside the shield
+    (:class:`policies.shield.ShieldedVecEnv`), and the rows also hold ``shield_active_share`` (the share of robot-steps
+    whose input it changed), ``shield_infeasible`` (robot-steps of maximal braking, (S8)) and
+    ``shield_correction_rms`` (the RMS of |applied - proposed| [N])."""
     venv = BatchedFlockingEnv(n_envs=1, seed=seed, infos="full", **env_kwargs)
+    if shield is not None:
+        from policies.shield import ShieldedVecEnv
+
+        venv = ShieldedVecEnv(venv, shield)
     rows: list[dict[str, float]] = []
     obs = venv.reset()
     for _ in range(episodes):
@@ -341,7 +421,16 @@ def evaluate_sb3(model: Any, normalizer: VecNormalize | None, env_kwargs: dict[s
                "length": float(infos[0]["episode"]["l"]), "J_q_mean": _finite_mean(J_q),
                "d_a_min": _finite_min(d_a), "d_o_min": _finite_min(d_o)}
         row.update({k: float(summary[k]) for k in SUMMARY_KEYS})
+        if shield is not None:
+            robot_steps = float(infos[0]["episode"]["l"]) * len(infos)
+            row["shield_active_share"] = sum(info["episode"]["shield_active"] for info in infos) / robot_steps
+            row["shield_correction_rms"] = math.sqrt(sum(info["episode"]["shield_correction_sq"] for info in infos)
+                                                     / robot_steps)
         rows.append(row)
+    if shield is not None:
+        total = venv.stats()["shield_infeasible"]
+        for row in rows:
+            row["shield_infeasible"] = total / len(rows)  # the mean per episode, as the other columns
     venv.close()
     return {k: _finite_mean([r[k] for r in rows]) for k in rows[0]}
 
@@ -365,9 +454,12 @@ class FlockingEvalCallback(BaseCallback):
     ``best_model_vecnormalize.pkl``.
     """
 
-    def __init__(self, env_kwargs: dict[str, Any], out: Path, eval_freq: int, episodes: int, seed: int) -> None:
+    def __init__(self, env_kwargs: dict[str, Any], out: Path, eval_freq: int, episodes: int, seed: int,
+                 shield: Any = None) -> None:
         super().__init__()
         self.env_kwargs, self.out, self.eval_freq = env_kwargs, out, int(eval_freq)
+        self.shield = shield
+        """A :class:`policies.shield.ShieldConfig`: the policy is evaluated inside the shield (what it trains in)."""
         self.episodes, self.seed = int(episodes), int(seed)
         self.csv_path = out / "eval.csv"
         self.best = -math.inf
@@ -387,7 +479,7 @@ class FlockingEvalCallback(BaseCallback):
         self.last_eval = self.num_timesteps
         normalizer = self.model.get_vec_normalize_env()
         result = {"timesteps": float(self.num_timesteps),
-                  **evaluate_sb3(self.model, normalizer, self.env_kwargs, self.episodes, self.seed)}
+                  **evaluate_sb3(self.model, normalizer, self.env_kwargs, self.episodes, self.seed, self.shield)}
         for key, value in result.items():
             if key != "timesteps" and np.isfinite(value):
                 self.logger.record(f"eval/{key}", value)
@@ -467,33 +559,48 @@ def make_model(cfg: TrainConfig, venv: VecNormalize, tensorboard_log: str | None
 
 def make_venv(cfg: TrainConfig, n_agents: int, copies: int, seed: int,
               previous: VecNormalize | None = None) -> VecNormalize:
-    """A normalised training VecEnv of ``copies`` swarms of ``n_agents``; with ``previous``, continue its running
-    statistics."""
+    """A normalised training VecEnv of ``copies`` swarms of ``n_agents`` (inside the shield with ``cfg.shield``);
+    with ``previous``, continue its running statistics."""
     venv = BatchedFlockingEnv(n_envs=copies, seed=seed, **cfg.env_kwargs(n_agents))
+    if cfg.shield:
+        from policies.shield import ShieldedVecEnv
+
+        venv = ShieldedVecEnv(venv, cfg.shield_config(), cfg.shield_penalty)
     norm = VecNormalize(venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma)
     if previous is not None:
         norm.obs_rms, norm.ret_rms = previous.obs_rms, previous.ret_rms
     return norm
 
 
-def baseline_returns(policy: Any, env_kwargs: dict[str, Any], episodes: int, seed: int) -> list[float]:
-    """Episode return per robot (mean over robots) of a FlockingPolicy, on seeds ``seed``, ``seed + 1``, ..."""
+def baseline_returns(policy: Any, env_kwargs: dict[str, Any], episodes: int, seed: int,
+                     shield: Any = None) -> list[float]:
+    """Episode return per robot (mean over robots) of a FlockingPolicy, on seeds ``seed``, ``seed + 1``, ...;
+    with ``shield`` (a :class:`policies.shield.ShieldConfig`) inside it (:class:`policies.shield.ShieldedEnv`)."""
     returns = []
     for k in range(episodes):
         env = flockenv.parallel_env(**env_kwargs)
+        if shield is not None:
+            from policies.shield import ShieldedEnv
+
+            env = ShieldedEnv(env, shield)
         record = run_episode(env, policy, seed=seed + k, progress=False)
         returns.append(record.total_reward / len(env.possible_agents))
     return returns
 
 
-def final_comparison(model_path: Path, env_kwargs: dict[str, Any], episodes: int, seed: int) -> dict[str, Any]:
-    """Mean episode reward per robot of the saved policy, zero input and uniform random input."""
+def final_comparison(model_path: Path, env_kwargs: dict[str, Any], episodes: int, seed: int,
+                     shield: Any = None) -> dict[str, Any]:
+    """Mean episode reward per robot of the saved policy, zero input and uniform random input; with ``shield`` all
+    three inside the shield, and ``learned_unshielded``: the saved policy without it."""
     from policies.learned import RandomPolicy, SB3Policy, ZeroPolicy
 
     out = {}
-    for name, policy in (("learned", SB3Policy.load(model_path)), ("zero", ZeroPolicy()),
-                         ("random", RandomPolicy(seed))):
-        returns = baseline_returns(policy, env_kwargs, episodes, seed)
+    candidates = [("learned", SB3Policy.load(model_path), shield), ("zero", ZeroPolicy(), shield),
+                  ("random", RandomPolicy(seed), shield)]
+    if shield is not None:
+        candidates.append(("learned_unshielded", SB3Policy.load(model_path), None))
+    for name, policy, shielded in candidates:
+        returns = baseline_returns(policy, env_kwargs, episodes, seed, shielded)
         out[name] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "returns": returns}
     return out
 
@@ -516,7 +623,9 @@ def train(cfg: TrainConfig, out: str | Path) -> Path:
         if used:
             register(out / folder, folder=True)
     logger = configure(str(out), formats)
-    evaluation = FlockingEvalCallback(full_kwargs, out, cfg.eval_freq, cfg.eval_episodes, seed=10_000 + cfg.seed)
+    shield = cfg.shield_config()
+    evaluation = FlockingEvalCallback(full_kwargs, out, cfg.eval_freq, cfg.eval_episodes, seed=10_000 + cfg.seed,
+                                      shield=shield)
     start = time.perf_counter()
     model, venv = _learn_stages(cfg, out, logger, evaluation, tensorboard_log)
     wall = time.perf_counter() - start
@@ -528,9 +637,12 @@ def train(cfg: TrainConfig, out: str | Path) -> Path:
     config["training"] = {"wall_time_s": wall, "timesteps": int(model.num_timesteps),
                           "timesteps_per_s": model.num_timesteps / wall,
                           "final_eval": evaluation.results[-1] if evaluation.results else None}
+    if shield is not None and cfg.eval_freq > 0:  # what was trained is the policy inside the shield; also without
+        config["training"]["final_eval_unshielded"] = evaluate_sb3(model, venv, full_kwargs, cfg.eval_episodes,
+                                                                   10_000 + cfg.seed)
     if cfg.final_eval_episodes > 0:
         config["final_comparison"] = final_comparison(model_path, full_kwargs, cfg.final_eval_episodes,
-                                                      seed=20_000 + cfg.seed)
+                                                      seed=20_000 + cfg.seed, shield=shield)
     write_json(out / "config.json", config)
     venv.close()
     logger.close()  # flush and close progress.csv
@@ -552,7 +664,7 @@ def _run_config(cfg: TrainConfig, full_kwargs: dict[str, Any]) -> dict[str, Any]
     """What ``config.json`` records before training: the settings, the stages, the env's kwargs (with the
     observation slots it chose) and the observation shape."""
     probe = flockenv.parallel_env(**full_kwargs)
-    return {**asdict(cfg), "name": cfg.name or cfg.algo, "dt": probe.dt, "stages": cfg.stages(),
+    return {**cfg.record(), "name": cfg.name or cfg.algo, "dt": probe.dt, "stages": cfg.stages(),
             "env_kwargs": json_kwargs({**full_kwargs, "max_neighbours": probe.max_neighbours,
                                        "max_obstacles": probe.max_obstacles}),
             "obs_shape": list(probe.observation_space(probe.possible_agents[0]).shape)}
@@ -578,6 +690,8 @@ def _learn_stages(cfg: TrainConfig, out: Path, logger: Any, evaluation: Flocking
         else:
             model.set_env(venv)
         callbacks: list[BaseCallback] = [progress, EpisodeMetricsCallback(), evaluation]
+        if cfg.shield:
+            callbacks.append(ShieldMetricsCallback())
         if cfg.critic_warmup > 0:
             callbacks.append(CriticWarmupCallback(cfg.critic_warmup))
         if cfg.checkpoint_freq > 0:

@@ -229,3 +229,68 @@ def test_critic_warmup_trains_the_critic_only(tmp_path):
     assert not all(torch.equal(initial[k], trained[k]) for k in critic)  # while the critic learned
     with pytest.raises(ValueError, match="critic_warmup"):
         tiny_config(algo="sac", critic_warmup=10)
+
+
+# ---------------------------------------------------------------------- training inside the safety shield
+
+
+def test_training_inside_the_shield_evaluates_what_it_trained(tmp_path):
+    """--shield: PPO learns in ShieldedVecEnv (the penalty on the correction in its rewards), eval.csv and the final
+    comparison run it inside the shield (and once without), config.json records the settings; the model plays inside
+    the shield by the registry's shielded:PATH."""
+    from policies.registry import make_env, make_policy
+    from policies.rollout import run_episode
+    from policies.shield import ShieldedVecEnv
+
+    path = train_rl.main(["--scenario", "free_flocking", "--n-agents", "4", "--episode-steps", "20", "--n-envs", "2",
+                          "--total-timesteps", "512", "--n-steps", "32", "--batch-size", "64", "--n-epochs", "1",
+                          "--eval-freq", "256", "--eval-episodes", "1", "--checkpoint-freq", "0",
+                          "--final-eval-episodes", "1", "--no-progress", "--shield", "--shield-penalty", "0.5",
+                          "--out", str(tmp_path / "run")])
+    out = path.parent
+    config = json.loads((out / "config.json").read_text())
+    assert config["shield"] is True and config["shield_penalty"] == 0.5
+    final, unshielded = config["training"]["final_eval"], config["training"]["final_eval_unshielded"]
+    assert {"shield_active_share", "shield_correction_rms", "shield_infeasible"} <= set(final)
+    assert 0.0 <= final["shield_active_share"] <= 1.0 and "shield_active_share" not in unshielded
+    assert set(unshielded) == set(final) - {"timesteps", "shield_active_share", "shield_correction_rms",
+                                            "shield_infeasible"}
+    assert set(config["final_comparison"]) == {"learned", "zero", "random", "learned_unshielded"}
+    header = (out / "eval.csv").read_text().splitlines()[0].split(",")
+    assert {"shield_active_share", "shield_correction_rms", "J_q_final"} <= set(header)
+    progress = (out / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"shield/active", "shield/infeasible", "shield/correction_rms", "eval/shield_active_share"} <= set(progress)
+
+    cfg = train_rl.TrainConfig(**{k: v for k, v in config.items() if k in {f.name for f in
+                                                                            dataclasses.fields(train_rl.TrainConfig)}})
+    venv = rl.make_venv(cfg, 4, 2, seed=0)
+    assert isinstance(venv.venv, ShieldedVecEnv) and venv.venv.correction_penalty == 0.5
+    venv.reset()
+    _, _, _, infos = venv.step(np.ones((8, 2), dtype=np.float32))
+    assert {"shield_proposed_force", "shield_correction_force", "shield_penalty"} <= set(infos[0])
+
+    policy = make_policy(f"shielded:{path}", "free_flocking")
+    assert policy.name == "shielded:ppo"
+    record = run_episode(make_env(policy, "free_flocking", duration=3.0), policy, seed=0, progress=False)
+    assert record.policy_stats["shield_agent_steps"] == 10 * 10
+
+
+def test_without_the_shield_nothing_changes():
+    cfg = train_rl.TrainConfig()
+    record = cfg.record()
+    assert "shield" not in record and "shield_penalty" not in record
+    assert record == {k: v for k, v in dataclasses.asdict(cfg).items() if not k.startswith("shield")}
+    assert cfg.shield_config() is None
+    assert type(rl.make_venv(tiny_config(), 4, 2, seed=0).venv) is BatchedFlockingEnv  # no wrapper between
+    shielded = train_rl.TrainConfig(shield=True, shield_penalty=0.2)
+    assert shielded.record()["shield"] is True and shielded.record()["shield_penalty"] == 0.2
+    with pytest.raises(ValueError, match="needs shield"):
+        train_rl.TrainConfig(shield_penalty=0.1)
+    with pytest.raises(ValueError, match="shield_penalty"):
+        train_rl.TrainConfig(shield=True, shield_penalty=-1.0)
+    with pytest.raises(ValueError, match="shield: .*unicycle"):
+        train_rl.TrainConfig(shield=True, dynamics="double_integrator")
+    parser = argparse.ArgumentParser()
+    train_rl.add_config_arguments(parser)
+    cfg = train_rl.config_from_args(parser.parse_args(["--shield", "--shield-penalty", "0.3"]))
+    assert (cfg.shield, cfg.shield_penalty) == (True, 0.3)

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import clarabel
 import numpy as np
@@ -18,6 +21,7 @@ from policies.registry import check_spec, make_env, make_policy, shielded_spec
 from policies.shield import (
     BACKENDS,
     ENV_INFO_KEYS,
+    PENALTY_INFO_KEY,
     SafetyShield,
     ShieldConfig,
     ShieldedEnv,
@@ -328,3 +332,114 @@ def test_specs_and_bad_input_are_refused_clearly():
     env = make_env(shield, "free_flocking", position_noise=0.1)
     with pytest.raises(ValueError, match="noise-free"):
         shield.reset(env)
+
+
+# ---------------------------------------------------------------- the VecEnv wrapper (training inside the shield)
+
+VEC_KWARGS = {"scenario": "obstacles", "initial_states": "random", "min_separation": 2.0, "max_steps": 25}
+
+
+@pytest.mark.parametrize(("swarms", "penalty"), [(1, 0.0), (3, 0.0), (3, 0.7)])
+def test_shielded_vec_env_is_shielded_env_swarm_by_swarm(swarms, penalty):
+    """ShieldedVecEnv around B swarms = B ShieldedEnvs around the FlockingEnvs the swarms equal (seeds s + b, the
+    same proposals): applied inputs and states bit for bit, every info entry, the (penalised) rewards, through an
+    auto-reset; the episode's shield counts are the ShieldedEnv's sums."""
+    pytest.importorskip("stable_baselines3")
+    from flockenv.vector import BatchedFlockingEnv
+    from policies.shield import ShieldedVecEnv
+
+    n = 20
+    venv = ShieldedVecEnv(BatchedFlockingEnv(n_envs=swarms, seed=7, **VEC_KWARGS), correction_penalty=penalty)
+    envs = [ShieldedEnv(flockenv.parallel_env(**VEC_KWARGS), correction_penalty=penalty) for _ in range(swarms)]
+    venv.reset()
+    assert all(set(ENV_INFO_KEYS) <= set(info) for info in venv.reset_infos)
+    for b, env in enumerate(envs):
+        env.reset(seed=7 + b)
+    rng = np.random.default_rng(1)
+    active = np.zeros(swarms * n, dtype=int)
+    episode_ends = 0
+    for _ in range(30):  # 25-step episodes: one auto-reset
+        proposed = rng.uniform(-1.0, 1.0, (swarms * n, 2)).astype(np.float32)
+        _, rewards, dones, infos = venv.step(proposed)
+        for b, env in enumerate(envs):
+            rows = slice(b * n, (b + 1) * n)
+            _, env_rewards, _, _, env_infos = env.step({f"robot_{i}": proposed[b * n + i] for i in range(n)})
+            assert np.array_equal(venv.last_applied[rows], env.unwrapped.trajectory()[2][-1])
+            assert np.array_equal(venv.last_proposed[rows], env.last_proposed)
+            assert np.array_equal(venv.last_correction[rows], env.last_correction)
+            for i in range(n):
+                agent, r = f"robot_{i}", b * n + i
+                keys = ENV_INFO_KEYS + ((PENALTY_INFO_KEY,) if penalty else ())
+                assert {k: infos[r][k] for k in keys} == {k: env_infos[agent][k] for k in keys}
+                assert rewards[r] == np.float32(env_rewards[agent])
+                active[r] += env_infos[agent]["shield_active"]
+            if not env.agents:  # the batched swarm reset itself: the same generator goes on
+                assert dones[rows].all()
+                for i in range(n):
+                    episode = infos[b * n + i]["episode"]
+                    assert episode["shield_active"] == active[b * n + i]
+                    assert episode["shield_correction_sq"] >= 0.0
+                active[rows] = 0
+                episode_ends += 1
+                env.reset()
+            else:
+                assert np.array_equal(venv.venv.states[b], env.unwrapped.states)
+    assert episode_ends == swarms and venv.stats()["shield_active"] > 0
+    assert venv.stats()["shield_agent_steps"] == 30 * swarms * n
+    if penalty == 0:  # the rewards are the batched env's own
+        assert np.array_equal(rewards, venv.venv.last_rewards.astype(np.float32))
+    else:
+        assert PENALTY_INFO_KEY not in ShieldedEnv(flockenv.parallel_env(**VEC_KWARGS)).reset(seed=0)[1]["robot_0"]
+
+
+def test_shielded_vec_env_trains_under_sb3_and_refuses_bad_input():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from flockenv.vector import BatchedFlockingEnv
+    from policies.shield import ShieldedVecEnv
+
+    small = {"scenario": "free_flocking", "n_agents": 4, "initial_states": "random", "max_steps": 8}
+    venv = ShieldedVecEnv(BatchedFlockingEnv(n_envs=2, **small), correction_penalty=0.1)
+    model = PPO("MlpPolicy", VecNormalize(venv), n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(128)
+    assert venv.stats()["shield_agent_steps"] >= 128 and np.all(np.abs(venv.last_applied) <= 1.0)
+    with pytest.raises(ValueError, match=r"swarm 1, robot_2"):
+        bad = np.zeros((8, 2))
+        bad[6, 0] = np.nan
+        venv.step(bad)
+    with pytest.raises(ValueError, match="one row per robot"):
+        venv.step(np.zeros((3, 2)))
+    with pytest.raises(RuntimeError, match="before reset"):
+        ShieldedVecEnv(BatchedFlockingEnv(n_envs=1, **small)).step(np.zeros((4, 2)))
+    with pytest.raises(TypeError, match="BatchedFlockingEnv"):
+        ShieldedVecEnv(flockenv.parallel_env(scenario="free_flocking"))
+    with pytest.raises(TypeError, match="ShieldConfig"):
+        ShieldedVecEnv(BatchedFlockingEnv(**small), {"margin": 0.1})
+    for penalty in (-1.0, float("nan"), "1"):
+        with pytest.raises(ValueError, match="correction_penalty"):
+            ShieldedVecEnv(BatchedFlockingEnv(**small), correction_penalty=penalty)
+        with pytest.raises(ValueError, match="correction_penalty"):
+            ShieldedEnv(flockenv.parallel_env(scenario="free_flocking"), correction_penalty=penalty)
+    with pytest.raises(ValueError, match="unicycle"):
+        ShieldedVecEnv(BatchedFlockingEnv(**small, dynamics="double_integrator"))
+    with pytest.warns(UserWarning, match="actuator noise"):
+        ShieldedVecEnv(BatchedFlockingEnv(**small, actuator_noise=0.1))
+
+
+def test_the_vec_env_wrapper_is_built_on_first_use():
+    """policies.shield imports no stable-baselines3 (nor torch) until ShieldedVecEnv is asked for."""
+    code = ("import sys, policies.shield as s\n"
+            "assert 'stable_baselines3' not in sys.modules and 'torch' not in sys.modules\n"
+            "from policies.shield import ShieldedVecEnv\n"
+            "assert ShieldedVecEnv is s.ShieldedVecEnv and ShieldedVecEnv.__module__ == 'policies.shield'\n"
+            "print(ShieldedVecEnv.__mro__[1].__name__)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(__file__).parents[2])
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "VecEnvWrapper"
+    import policies.shield
+
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        policies.shield.nothing  # noqa: B018
