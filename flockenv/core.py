@@ -17,7 +17,7 @@ from __future__ import annotations
 import difflib
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -372,10 +372,12 @@ class SwarmCore:
         values = self.stats.summary_values(self._all_swarms, self.steps, j_q)
         return [dict(zip(SUMMARY_INFO_KEYS, row, strict=True)) for row in values]
 
-    def info_rows(self, saturated: np.ndarray, terms: np.ndarray | None) -> list[dict[str, Any]]:
+    def info_rows(self, saturated: np.ndarray, terms: np.ndarray | None,
+                  names: Sequence[str] | None = None) -> list[dict[str, Any]] | dict[str, dict[str, Any]]:
         """The infos of ``infos="full"`` (:data:`INFO_KEYS`), one dict of Python numbers per robot (B N): its swarm's
         metrics and summary, then its own entries; ``saturated`` (B N,) the last step's saturation, ``terms`` its
-        reward terms (T, B N) (None: zeros, at a reset)."""
+        reward terms (T, B N) (None: zeros, at a reset). With ``names`` (one per row), a dict from name to row
+        (a ParallelEnv's infos, built in place), else the list of rows."""
         N = self.n_agents
         nbrs = self.neighbours()  # the blocks' graphs joined once for every use
         j_q = self.lattice_irregularity(nbrs)
@@ -386,16 +388,24 @@ class SwarmCore:
             terms = np.zeros((len(TERM_NAMES), self.n_rows))
         # per-row entries from Python lists (indexing numpy arrays element by element is slow at large N)
         columns = [nbrs.degree.tolist(), saturated.tolist(), self.saturation_count.tolist(), *terms.tolist()]
-        rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
-        if len(rows) <= SMALL_INFO_ROWS:  # row by row (the same dicts; measured faster for a few rows)
+        if self.n_rows <= SMALL_INFO_ROWS:  # row by row (the same dicts; measured faster for a few rows)
+            if names is not None and self.n_swarms == 1:  # a ParallelEnv's infos, built in place
+                swarm, infos = per_swarm[0], {}
+                for name, row in zip(names, zip(*columns, strict=True), strict=True):
+                    infos[name] = info = swarm.copy()
+                    for key, value in zip(ROW_INFO_KEYS, row, strict=True):
+                        info[key] = value
+                return infos
+            rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
             for info, row in zip(rows, zip(*columns, strict=True), strict=True):
                 for key, value in zip(ROW_INFO_KEYS, row, strict=True):
                     info[key] = value
-            return rows
-        for key, column in zip(ROW_INFO_KEYS, columns, strict=True):  # one entry per key: the columns above
-            for info, value in zip(rows, column, strict=True):
-                info[key] = value
-        return rows
+        else:
+            rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]
+            for key, column in zip(ROW_INFO_KEYS, columns, strict=True):  # one entry per key: the columns above
+                for info, value in zip(rows, column, strict=True):
+                    info[key] = value
+        return rows if names is None else dict(zip(names, rows, strict=True))
 
     # ------------------------------------------------------------------ internals
 

@@ -425,7 +425,7 @@ class FlockingEnv(SwarmAdapter, ParallelEnv, EzPickle):
                 return {agent: {} for agent in self.agents}
             summary = self._core.summary_infos()[0]
             return {agent: dict(summary) for agent in self.agents}
-        infos = dict(zip(self.agents, self._core.info_rows(saturated, terms), strict=True))
+        infos = self._core.info_rows(saturated, terms, self.agents)
         if self.info_mode == "verbose":
             nbrs = self._core.neighbours()
             names = list(map(self.possible_agents.__getitem__, nbrs.pair_j.tolist()))  # pairs are sorted by i
