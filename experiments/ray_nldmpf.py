@@ -46,7 +46,7 @@ import numpy as np
 
 from policies.base import FlockingPolicy
 from policies.network import IdealNetwork, Network
-from policies.nldmpf import NLDMPF, PHASES, Broadcast, NLDMPFConfig, batch_widths
+from policies.nldmpf import NLDMPF, PHASES, Broadcast, NLDMPFConfig, batch_widths, checked_states
 
 PLACEMENT_TIMEOUT_S = 120.0
 """How long the actors may take to start [s] (a node's CPUs busy with other work: it ends with an error)."""
@@ -252,10 +252,7 @@ class RayNLDMPF(FlockingPolicy):
         start = time.perf_counter()
         agents = self._rows(agents, len(observations["state"]))
         idx = np.array([self.index[a] for a in agents], dtype=np.int64)
-        states = np.asarray(observations["state"]).astype(float)
-        if not np.all(np.isfinite(states)):
-            bad = [agents[i] for i in np.flatnonzero(~np.all(np.isfinite(states), axis=1))]
-            raise ValueError(f"non-finite state in the observation of {bad}")
+        states = checked_states(observations, agents)
         # the broadcast goes with each call: a few kB, which Ray sends inline (a ray.put of it cost 3 ms more here)
         broadcast = Broadcast(self.k, agents, states, self.plans.copy(), batch_widths(observations))
         columns = {key: np.asarray(value) for key, value in observations.items()}

@@ -246,10 +246,7 @@ class NLDMPF(FlockingPolicy):
         start = time.perf_counter()
         agents = self._rows(agents, len(observations["state"]))
         idx = np.array([self.index[a] for a in agents], dtype=np.int64)
-        states = np.asarray(observations["state"]).astype(float)
-        if not np.all(np.isfinite(states)):
-            bad = [agents[i] for i in np.flatnonzero(~np.all(np.isfinite(states), axis=1))]
-            raise ValueError(f"non-finite state in the observation of {bad}")
+        states = checked_states(observations, agents)
         swarm, swarm_states, widths = (idx, states, None) if broadcast is None else self._take_broadcast(broadcast)
         # Algorithm 1, lines 2-3: send x_{i,k} and U*_{i,k-1}; receive the neighbours'
         self._sent_plans[self.k] = self.plans.copy()
@@ -359,6 +356,16 @@ class NLDMPF(FlockingPolicy):
         beta -= origin[:, None, :]
         x_ref[:, :2] = np.where(has_ref[:, None], x_ref[:, :2] - origin, 0.0)
         return LocalProblems(x0, nb_pred, nb_mask, beta, beta_mask, x_ref, has_ref)
+
+
+def checked_states(observations: dict[str, np.ndarray], agents: list[str]) -> np.ndarray:
+    """The observed own states (N, n) of ``agents`` as floats; ``ValueError`` naming the agents whose state is not
+    finite."""
+    states = np.asarray(observations["state"]).astype(float)
+    if not np.all(np.isfinite(states)):
+        bad = [agents[i] for i in np.flatnonzero(~np.all(np.isfinite(states), axis=1))]
+        raise ValueError(f"non-finite state in the observation of {bad}")
+    return states
 
 
 def _compact(ids: np.ndarray, masks: np.ndarray, values: np.ndarray, width: int | None = None
