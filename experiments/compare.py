@@ -47,7 +47,12 @@ import numpy as np
 
 import flockenv
 from experiments.io import claim_output_dir, json_float, save_figure, usage_error, write_csv, write_json, write_npz
-from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
+from experiments.nldmpf_cli import (
+    add_nldmpf_arguments,
+    check_nldmpf_arguments,
+    check_policy_specs,
+    nldmpf_options,
+)
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv.metrics import SUMMARY_FIELDS
 from policies import registry
@@ -462,11 +467,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.seed = 0 if args.seed is None else args.seed
     check_sweep_arguments(parser, args)
     check_nldmpf_arguments(parser, args)
-    for spec in args.policies:
-        try:
-            check_spec(spec)
-        except ValueError as err:
-            parser.error(str(err))
+    check_policy_specs(parser, args.policies)
     if args.seeds < 0:
         parser.error(f"--seeds must be >= 0, got {args.seeds}")
     if args.min_separation is not None and not (np.isfinite(args.min_separation) and args.min_separation >= 0):

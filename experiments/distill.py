@@ -107,6 +107,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
                    help="swarm sizes of the random episodes")
     p.add_argument("--min-separation", type=float, default=d.min_separation)
     p.add_argument("--obstacle-jitter", type=float, default=d.obstacle_jitter)
+    p.add_argument("--start-clearance", type=float, default=d.start_clearance,
+                   help="place again every robot of a random start closer than this to an obstacle [m] "
+                        "(0: the env's own start; a large swarm's start box covers obstacles)")
     p.add_argument("--beta0", type=float, default=d.beta0, help="expert share of round 1 (halved every round)")
     p.add_argument("--target", default=d.target, choices=TARGETS)
     p.add_argument("--net-arch", type=int, nargs="+", default=list(d.net_arch))
@@ -140,8 +143,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
         cfg = DistillConfig(scenario=args.scenario, rounds=args.rounds, episodes=args.episodes,
                             duration=args.duration, short_episodes=args.short_episodes,
                             short_duration=args.short_duration, agents=tuple(args.agents),
-                            min_separation=args.min_separation,
-                            obstacle_jitter=args.obstacle_jitter, beta0=args.beta0, target=args.target,
+                            min_separation=args.min_separation, obstacle_jitter=args.obstacle_jitter,
+                            start_clearance=args.start_clearance, beta0=args.beta0, target=args.target,
                             net_arch=tuple(args.net_arch),
                             gradient_steps=300 if args.quick_train else args.gradient_steps,
                             batch_size=args.batch_size, learning_rate=args.learning_rate,

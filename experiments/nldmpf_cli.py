@@ -1,5 +1,5 @@
-"""The scripts' NLDMPF options (``--qp-solver``, ``--nldmpf-workers``); the rollout itself is
-:func:`policies.rollout.run_episode`."""
+"""The scripts' policy options: NLDMPF's backend (``--qp-solver``, ``--nldmpf-workers``) and the policy specs of
+``--policies``; the rollout itself is :func:`policies.rollout.run_episode`."""
 
 from __future__ import annotations
 
@@ -38,3 +38,15 @@ def check_nldmpf_arguments(parser: Any, args: Any) -> None:
         nldmpf_options(args)
     except ValueError as err:
         parser.error(str(err).replace("workers=", "--nldmpf-workers ").replace("qp_solver=", "--qp-solver "))
+
+
+def check_policy_specs(parser: Any, specs: list[str], option: str | None = None) -> None:
+    """``parser.error`` naming the first spec of ``specs`` that :func:`policies.registry.check_spec` refuses (its
+    message, after ``OPTION: `` when ``option`` is given)."""
+    from policies.registry import check_spec
+
+    for spec in specs:
+        try:
+            check_spec(spec)
+        except ValueError as err:
+            parser.error(f"{option}: {err}" if option else str(err))

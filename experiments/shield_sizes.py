@@ -28,48 +28,31 @@ import numpy as np
 
 from experiments.compare import _file_safe
 from experiments.io import claim_output_dir, json_float, usage_error, write_csv, write_json
-from experiments.nldmpf_cli import add_nldmpf_arguments, check_nldmpf_arguments, nldmpf_options
+from experiments.nldmpf_cli import (
+    add_nldmpf_arguments,
+    check_nldmpf_arguments,
+    check_policy_specs,
+    nldmpf_options,
+)
 from experiments.sweep import Run, add_sweep_arguments, check_sweep_arguments, run_sweep
 from flockenv import metrics
-from policies.registry import check_spec, make_env, make_policy
+from policies.registry import make_env, make_policy
 
 SCENARIO = "obstacles"
 PAPER_N = 20
 OBSTACLE_CLEARANCE = 1.0
 """[m] a random start keeps every robot at least this far outside every obstacle (:func:`random_start`)."""
-MAX_DRAWS = 10_000
 
 
 def random_start(n_agents: int, seed: int, min_separation: float) -> tuple[np.ndarray, int]:
-    """The env's random start of ``seed`` (:func:`flockenv.scenarios.random_initial_states` of the generator
-    ``reset(seed=seed)`` seeds: ``n_agents`` robots ``min_separation`` apart in the start box of the paper's
-    density), with every robot closer than :data:`OBSTACLE_CLEARANCE` to an obstacle (or inside one) placed again,
-    uniformly in the box, at least that far from every obstacle and ``min_separation`` from the others (a second
-    generator, seeded (seed, 1)): from N = 160 on the grown box covers obstacles, and a start inside one is an entry
-    no controller avoids. Returns the states and how many robots were placed again (0: the env's own start)."""
-    from flockenv.geometry import beta_agents
-    from flockenv.scenarios import make_scenario, random_initial_states, scaled_start_box
+    """The env's random start of ``seed``: ``n_agents`` robots ``min_separation`` apart in the start box of the
+    paper's density, every robot :data:`OBSTACLE_CLEARANCE` outside every obstacle
+    (:func:`flockenv.scenarios.clear_random_start`). Returns the states and how many robots were placed again."""
+    from flockenv.scenarios import clear_random_start, make_scenario, scaled_start_box
 
     sc = make_scenario(SCENARIO, min_separation=min_separation,
                        **scaled_start_box(make_scenario(SCENARIO), n_agents))
-    states = random_initial_states(sc, np.random.default_rng(seed))
-    obstacles = sc.obstacle_array
-    rng = np.random.default_rng([seed, 1])
-    moved = 0
-    for i in range(len(states)):
-        if beta_agents(states[i:i + 1, :2], obstacles)[1].min() >= OBSTACLE_CLEARANCE:
-            continue
-        moved += 1
-        others = np.delete(states[:, :2], i, axis=0)
-        for _ in range(MAX_DRAWS):
-            q = rng.uniform(sc.init_low, sc.init_high)
-            if beta_agents(q[None], obstacles)[1].min() >= OBSTACLE_CLEARANCE and \
-                    (not len(others) or np.linalg.norm(others - q, axis=1).min() >= min_separation):
-                states[i, :2] = q
-                break
-        else:
-            raise ValueError(f"cannot place robot {i} of {n_agents} clear of the obstacles")
-    return states, moved
+    return clear_random_start(sc, seed, OBSTACLE_CLEARANCE)
 
 
 def min_centre_distance(states: np.ndarray) -> float:
@@ -172,11 +155,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     check_sweep_arguments(parser, args)
     check_nldmpf_arguments(parser, args)
-    for spec in args.policies:
-        try:
-            check_spec(spec)
-        except ValueError as err:
-            parser.error(str(err))
+    check_policy_specs(parser, args.policies)
     if min(args.sizes) < 1:
         parser.error(f"--sizes must all be >= 1, got {args.sizes}")
     if args.seeds < 0 or (args.seeds == 0 and not args.paper):

@@ -389,17 +389,16 @@ class SwarmCore:
         # per-row entries from Python lists (indexing numpy arrays element by element is slow at large N)
         columns = [nbrs.degree.tolist(), saturated.tolist(), self.saturation_count.tolist(), *terms.tolist()]
         if self.n_rows <= SMALL_INFO_ROWS:  # row by row (the same dicts; measured faster for a few rows)
+            # (a row of ``columns`` has one value per key of ROW_INFO_KEYS: dict.update of their zip, unchecked)
             if names is not None and self.n_swarms == 1:  # a ParallelEnv's infos, built in place
                 swarm, infos = per_swarm[0], {}
                 for name, row in zip(names, zip(*columns, strict=True), strict=True):
                     infos[name] = info = swarm.copy()
-                    for key, value in zip(ROW_INFO_KEYS, row, strict=True):
-                        info[key] = value
+                    info.update(zip(ROW_INFO_KEYS, row))
                 return infos
             rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
             for info, row in zip(rows, zip(*columns, strict=True), strict=True):
-                for key, value in zip(ROW_INFO_KEYS, row, strict=True):
-                    info[key] = value
+                info.update(zip(ROW_INFO_KEYS, row))
         else:
             rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]
             for key, column in zip(ROW_INFO_KEYS, columns, strict=True):  # one entry per key: the columns above

@@ -259,6 +259,38 @@ def _separated(q: np.ndarray, scenario: Scenario, rng: np.random.Generator) -> n
     return q
 
 
+def clear_random_start(scenario: Scenario, seed: int, clearance: float) -> tuple[np.ndarray, int]:
+    """The env's random start of ``seed`` (:func:`random_initial_states` of the generator ``reset(seed=seed)``
+    seeds) with every robot closer than ``clearance`` [m] to an obstacle's boundary (or inside it) placed again,
+    uniformly in the start box, at least ``clearance`` outside every obstacle and ``scenario.min_separation`` from
+    every other robot (a second generator, seeded ``[seed, 1]``). A start box grown for a large swarm at the paper's
+    density (:func:`scaled_start_box`, from N = 160 on) covers obstacles, and a start inside one is an obstacle entry
+    no controller avoids. Returns the states and how many robots were placed again (0: the env's own start)."""
+    from flockenv.geometry import beta_agents
+
+    states = random_initial_states(scenario, np.random.default_rng(seed))
+    obstacles = scenario.obstacle_array
+    if not len(obstacles):
+        return states, 0
+    rng = np.random.default_rng([seed, 1])
+    moved = 0
+    for i in range(len(states)):
+        if beta_agents(states[i:i + 1, :2], obstacles)[1].min() >= clearance:
+            continue
+        moved += 1
+        others = np.delete(states[:, :2], i, axis=0)
+        for _ in range(MAX_PLACEMENT_DRAWS):
+            q = rng.uniform(scenario.init_low, scenario.init_high)
+            if beta_agents(q[None], obstacles)[1].min() >= clearance and \
+                    (not len(others) or np.linalg.norm(others - q, axis=1).min() >= scenario.min_separation):
+                states[i, :2] = q
+                break
+        else:
+            raise ValueError(f"cannot place robot {i} of {len(states)} {clearance} m clear of the obstacles in the "
+                             f"box {scenario.init_low}-{scenario.init_high}")
+    return states, moved
+
+
 def initial_states(scenario: Scenario, spec: str | np.ndarray, rng: np.random.Generator,
                    state_dim: int = 5) -> np.ndarray:
     """Initial states from ``"paper"``, ``"random"`` or an explicit (N, n) array."""
@@ -285,4 +317,4 @@ def initial_states(scenario: Scenario, spec: str | np.ndarray, rng: np.random.Ge
 
 
 __all__ = ["Scenario", "check_real", "free_flocking", "obstacles", "SCENARIOS", "make_scenario", "initial_states",
-           "paper_initial_states", "random_initial_states", "PAPER_OBSTACLES"]
+           "paper_initial_states", "random_initial_states", "clear_random_start", "scaled_start_box", "PAPER_OBSTACLES"]

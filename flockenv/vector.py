@@ -297,6 +297,15 @@ class BatchedFlockingEnv(SwarmAdapter, VecEnv):
             return [int(indices)]
         return [int(i) for i in indices]
 
+    def checked_actions(self, actions: Any) -> np.ndarray:
+        """``actions`` as the next step would apply them: a float64 (num_envs, m) array, one row per robot (from
+        the shapes :meth:`step_async` takes), every row checked (``ValueError`` naming the first bad row, e.g. a
+        NaN). For a wrapper that changes the actions before they are stepped (:class:`policies.shield.ShieldedVecEnv`);
+        ``RuntimeError`` before :meth:`reset`."""
+        if not self._started:
+            raise RuntimeError("step() before reset(); call reset() first")
+        return self._action_array(actions)
+
     def _action_array(self, actions: Any) -> np.ndarray:
         m, raw = self.model.input_dim, np.asarray(actions)
         if raw.shape not in ((self.num_envs, m), (self.num_envs * m,)):  # another shape would mix up the rows

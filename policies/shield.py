@@ -837,9 +837,7 @@ def _shielded_vec_env_class() -> type:
                     "beta_mask": np.concatenate([c["beta_mask"] for c in per_swarm])}
 
         def step_async(self, actions: np.ndarray) -> None:
-            if not self.venv._started:
-                raise RuntimeError("step() before reset(); call reset() first")
-            proposed = self.venv._action_array(actions)  # (B N, 2) float64; ValueError naming the row
+            proposed = self.venv.checked_actions(actions)  # (B N, 2) float64; ValueError naming the row
             sensed = self.sensed()
             t0 = time.perf_counter()
             result = filter_inputs(sensed["state"], sensed["neighbour_states"], sensed["neighbour_mask"],

@@ -31,8 +31,8 @@ def section_names() -> list[str]:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    from flockenv.scenarios import SCENARIOS  # (here: the worker of the other simulators imports this module
-    from policies.registry import check_spec  # without flockenv's dependencies)
+    from experiments.nldmpf_cli import check_policy_specs  # (here: the worker of the other simulators imports
+    from flockenv.scenarios import SCENARIOS  # this module without flockenv's dependencies)
 
     parser = argparse.ArgumentParser(description="Speed benchmarks of the project, one section per component.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -105,14 +105,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                      f"got {args.n_sqp}")
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} is a file, not a folder (of benchmark.json): choose another --out")
-    for spec in ([args.student] if args.student else []) + list(args.sweep_policies):
-        option = "--student" if spec == args.student else "--sweep-policies"
-        if option == "--student" and not spec.endswith((".npz", ".json")):
-            parser.error(f"--student takes a student's .npz (with its .json beside it), got {spec!r}")
-        try:
-            check_spec(spec)
-        except ValueError as err:
-            parser.error(f"{option}: {err}")
+    if args.student:
+        if not args.student.endswith((".npz", ".json")):
+            parser.error(f"--student takes a student's .npz (with its .json beside it), got {args.student!r}")
+        check_policy_specs(parser, [args.student], "--student")
+    check_policy_specs(parser, list(args.sweep_policies), "--sweep-policies")
     if args.python is not None and shutil.which(args.python) is None:
         parser.error(f"--python {args.python}: no such interpreter")
     return args

@@ -50,7 +50,7 @@ import flockenv
 from flockenv._atomic import replaced_atomically, write_json, write_npz
 from flockenv.dynamics import Unicycle, make_dynamics
 from flockenv.observations import FlatLayout, observation_size
-from flockenv.scenarios import scaled_start_box
+from flockenv.scenarios import clear_random_start, scaled_start_box
 from flockenv.validation import choice, integer, integers, mapping, optional_real, real
 from policies.nldmpf import backend_for
 from policies.registry import make_env, make_policy
@@ -116,6 +116,10 @@ class DistillConfig:
     """Random initial positions at least this far apart [m]."""
     obstacle_jitter: float = 3.0
     """Half the random episodes move every obstacle centre by U(-j, j) per coordinate [m] (0: the paper's layout)."""
+    start_clearance: float = 0.0
+    """A random start places again every robot closer than this [m] to an obstacle's boundary or inside one
+    (:func:`flockenv.scenarios.clear_random_start`; 0: the env's own random start). The start box of a large swarm
+    at the paper's density covers obstacles (from N = 160 on), and a start inside one teaches nothing."""
     beta0: float = 0.5
     beta_decay: float = 0.5
     target: str = "action"
@@ -175,7 +179,8 @@ class DistillConfig:
         self.net_arch = integers("net_arch", self.net_arch, 1)
         for name in ("beta0", "beta_decay"):
             setattr(self, name, real(name, getattr(self, name), low=0.0, high=1.0))
-        for name in ("min_separation", "obstacle_jitter", "safety_weight", "safety_radius", "safety_learning_rate"):
+        for name in ("min_separation", "obstacle_jitter", "start_clearance", "safety_weight", "safety_radius",
+                     "safety_learning_rate"):
             setattr(self, name, real(name, getattr(self, name), nonnegative=True))
         self.learning_rate = real("learning_rate", self.learning_rate, positive=True)
         self.validation = real("validation", self.validation, low=0.0, high=0.5, open_low=True, open_high=True)
@@ -221,6 +226,8 @@ class DistillConfig:
                              "seed": EVAL_SEEDS_BELOW + 1000 * round_ + e, "scenario_options": options})
             if self.nldmpf:  # (absent by default: runs of earlier distillations, without the key, still resume)
                 episodes[-1]["nldmpf"] = dict(self.nldmpf)
+            if self.start_clearance > 0 and not paper:  # (absent by default, as nldmpf)
+                episodes[-1]["start_clearance"] = self.start_clearance
         return episodes
 
 
@@ -273,15 +280,19 @@ class LabelledMixture:
 
 def expert_episode(scenario: str, initial_states: str, seed: int, scenario_options: dict[str, Any], beta: float,
                    student_sha256: str | None, max_neighbours: int, max_obstacles: int, data_dir: str,
-                   key: str, nldmpf: dict[str, Any] | None = None) -> dict[str, Any]:
+                   key: str, nldmpf: dict[str, Any] | None = None, start_clearance: float = 0.0) -> dict[str, Any]:
     """One episode of a round (:class:`LabelledMixture` over :func:`policies.rollout.run_episode`): NLDMPF labels
     every robot-step; each robot applies the label with probability ``beta``, the student's input
     (``DATA_DIR/students/SHA.npz``) otherwise. Writes ``DATA_DIR/KEY.npz`` (``obs`` (S, D) float32 flat
     observations, ``action`` (S, m) the expert's inputs, ``plan1`` (S, m) the second input of its plan) and returns
-    the sample count, the episode's metrics and collision counts."""
+    the sample count, the episode's metrics and collision counts. With ``start_clearance`` > 0 a random start has
+    every robot that far outside the obstacles (:func:`flockenv.scenarios.clear_random_start`)."""
     start = time.perf_counter()
     expert = make_policy("nldmpf", scenario, nldmpf)
-    env = make_env(expert, scenario, initial_states=initial_states, **scenario_options)
+    states: str | np.ndarray = initial_states
+    if start_clearance > 0 and initial_states == "random":
+        states, _ = clear_random_start(flockenv.make_scenario(scenario, **scenario_options), seed, start_clearance)
+    env = make_env(expert, scenario, initial_states=states, **scenario_options)
     student = None
     if student_sha256 is not None and beta < 1.0:
         student = load_student(Path(data_dir) / "students" / f"{student_sha256}.npz")

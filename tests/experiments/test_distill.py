@@ -57,6 +57,27 @@ def test_config_is_checked_before_any_episode(capsys):
             distill.DistillConfig(**bad)
 
 
+def test_start_clearance_keeps_large_swarms_out_of_the_obstacles(tmp_path):
+    args, cfg = distill.parse_args(["--agents", "200", "200", "--start-clearance", "1", "--episodes", "3",
+                                    "--qp-solver", "batched", "--out", str(tmp_path / "never")])
+    assert cfg.start_clearance == 1.0
+    settings = cfg.episode_settings(0)
+    assert "start_clearance" not in settings[0]  # the paper's start
+    assert [s["start_clearance"] for s in settings[1:]] == [1.0, 1.0]
+    assert all("start_clearance" not in s for s in distill.DistillConfig(episodes=3).episode_settings(0))
+    episode = {**settings[1], "scenario_options": {**settings[1]["scenario_options"], "duration": 0.6}}
+    plain = {k: v for k, v in episode.items() if k != "start_clearance"}
+    common = {"beta": 1.0, "student_sha256": None, "max_neighbours": 6, "max_obstacles": 2,
+              "data_dir": str(tmp_path)}
+    with pytest.warns(UserWarning, match="robots start inside an obstacle"):
+        inside = distillation.expert_episode(**plain, **common, key="plain")
+    clear = distillation.expert_episode(**episode, **common, key="clear")
+    assert inside["summary"]["obstacle_entries"] > 0  # 200 robots at the paper's density: some start inside one
+    assert clear["summary"]["obstacle_entries"] == 0 and clear["samples"] == inside["samples"] == 400
+    with pytest.raises(ValueError, match="start_clearance"):
+        distill.DistillConfig(start_clearance=-1.0)
+
+
 def test_ship_writes_only_into_a_source_checkout_over_shipped_students(tmp_path):
     checkout = tmp_path / "repo"
     (checkout / ".git").mkdir(parents=True)

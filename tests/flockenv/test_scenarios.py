@@ -8,12 +8,14 @@ import pytest
 from flockenv.scenarios import (
     PAPER_OBSTACLES,
     Scenario,
+    clear_random_start,
     free_flocking,
     initial_states,
     make_scenario,
     obstacles,
     paper_initial_states,
     random_initial_states,
+    scaled_start_box,
 )
 
 
@@ -125,3 +127,29 @@ def test_min_separation_redraws_only_close_robots():
         random_initial_states(sc.with_options(min_separation=10.0), np.random.default_rng(0))
     with pytest.raises(ValueError, match="min_separation"):
         obstacles(min_separation=-1.0)
+
+
+def test_clear_random_start_moves_only_robots_near_an_obstacle():
+    base = obstacles()
+    small = obstacles(min_separation=2.0, **scaled_start_box(base, 20))  # the paper's box: clear of every obstacle
+    states, moved = clear_random_start(small, 3, 1.0)
+    assert moved == 0
+    np.testing.assert_array_equal(states, random_initial_states(small, np.random.default_rng(3)))
+    big = obstacles(min_separation=2.0, **scaled_start_box(base, 200))  # a box over the obstacles
+    plain = random_initial_states(big, np.random.default_rng(3))
+    states, moved = clear_random_start(big, 3, 1.0)
+    centres, radii = np.asarray(PAPER_OBSTACLES)[:, :2], np.asarray(PAPER_OBSTACLES)[:, 2]
+    def clearance(q):  # centre-to-boundary distance of each robot to its nearest obstacle (by hand)
+        return (np.linalg.norm(q[:, None] - centres[None], axis=-1) - radii).min(axis=1)
+    near = clearance(plain[:, :2]) < 1.0
+    assert moved == near.sum() >= 1
+    np.testing.assert_array_equal(states[~near], plain[~near])  # the others: the env's own start
+    np.testing.assert_array_equal(states[near, 2:], plain[near, 2:])  # heading and speed kept
+    assert clearance(states[:, :2]).min() >= 1.0
+    gaps = np.linalg.norm(states[:, None, :2] - states[None, :, :2], axis=-1)[np.triu_indices(200, 1)]
+    assert gaps.min() >= 2.0
+    with pytest.raises(ValueError, match="cannot place robot .* 1000.0 m clear of the obstacles"):
+        clear_random_start(big, 3, 1000.0)
+    free = free_flocking(n_agents=5)
+    np.testing.assert_array_equal(clear_random_start(free, 1, 1.0)[0],
+                                  random_initial_states(free, np.random.default_rng(1)))

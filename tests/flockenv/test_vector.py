@@ -293,11 +293,17 @@ def test_bad_actions_and_arguments():
     venv = BatchedFlockingEnv(n_envs=2, seed=0, scenario="free_flocking", n_agents=3, initial_states="random")
     with pytest.raises(RuntimeError, match="reset"):
         venv.step(np.zeros((6, 2)))
+    with pytest.raises(RuntimeError, match="reset"):
+        venv.checked_actions(np.zeros((6, 2)))
     venv.reset()
     bad = np.zeros((6, 2))
     bad[4, 1] = np.nan
     with pytest.raises(ValueError, match=r"row 4 \(swarm 1, robot_1\)"):
         venv.step(bad)
+    with pytest.raises(ValueError, match=r"row 4 \(swarm 1, robot_1\)"):
+        venv.checked_actions(bad)
+    flat = venv.checked_actions(np.arange(12, dtype=np.float32) / 100)  # the rows flat, as step takes them
+    assert flat.dtype == np.float64 and flat.shape == (6, 2) and flat[5, 1] == np.float32(0.11)
     with pytest.raises(ValueError, match="shape"):
         venv.step(np.zeros((5, 2)))
     big = np.zeros((6, 2))

@@ -451,6 +451,8 @@ def train_fields() -> list[Field]:
         Field("name", st.none() | st.text(string.ascii_letters, min_size=1, max_size=5),
               lambda v: v is None or (isinstance(v, str) and v != "")),
         Field("init_student", st.sampled_from([None, STUDENT]), lambda v: v is None or v == STUDENT),
+        boolean("shield"),  # a penalty on the shield's correction needs the shield (off here: only 0 is valid)
+        Field("shield_penalty", st.sampled_from([0, 0.0]), lambda v: finite(v) and float(v) == 0),
     ]
 
 
@@ -510,7 +512,7 @@ def distill_fields() -> list[Field]:
         Field("agents", st.integers(2, 5).flatmap(lambda lo: st.tuples(st.just(lo), st.integers(lo, 8))), agents_ok,
               names=("agents",)),
         Field("min_separation", st.floats(0.0, 3.0), lambda v: finite(v) and v >= 0, use_error=True),
-        nonnegative("obstacle_jitter", 5.0), unit("beta0"), unit("beta_decay"),
+        nonnegative("obstacle_jitter", 5.0), nonnegative("start_clearance", 2.0), unit("beta0"), unit("beta_decay"),
         choice("target", TARGETS), choice("safety_loss", SAFETY_LOSSES), choice("activation", ("tanh", "relu")),
         Field("net_arch", st.lists(st.integers(1, 64), min_size=1, max_size=3),
               lambda v: widths("w").ok(v) and small_actor(50, v)),
