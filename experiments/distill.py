@@ -123,6 +123,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
     p.add_argument("--safety-weight", type=float, default=d.safety_weight,
                    help="weight of the safety term in the fine-tuning's loss")
     p.add_argument("--safety-radius", type=float, default=d.safety_radius)
+    p.add_argument("--safety-obstacle-radius", type=float, default=d.safety_obstacle_radius,
+                   help="the safety term also costs an input predicted to bring the robot within this of a sensed "
+                        "obstacle [m] (0: neighbours only)")
     p.add_argument("--safety-learning-rate", type=float, default=d.safety_learning_rate)
     p.add_argument("--safety-horizon", type=int, default=d.safety_horizon)
     p.add_argument("--seed", type=int, default=d.seed)
@@ -150,6 +153,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, Disti
                             batch_size=args.batch_size, learning_rate=args.learning_rate,
                             safety_steps=args.safety_steps, safety_loss=args.safety_loss,
                             safety_weight=args.safety_weight, safety_radius=args.safety_radius,
+                            safety_obstacle_radius=args.safety_obstacle_radius,
                             safety_horizon=args.safety_horizon, safety_learning_rate=args.safety_learning_rate,
                             seed=args.seed, nldmpf=nldmpf_options(args))
     except ValueError as err:

@@ -70,6 +70,10 @@ class FlatLayout:
         """The neighbours' part of flat observations ``obs`` (..., D) as (..., K, NEIGHBOUR_FEATURES)."""
         return obs[..., self.neighbours].reshape(*obs.shape[:-1], self.max_neighbours, NEIGHBOUR_FEATURES)
 
+    def obstacle_rows(self, obs):
+        """The beta-agents' part of flat observations ``obs`` (..., D) as (..., K_o, OBSTACLE_FEATURES)."""
+        return obs[..., self.obstacles].reshape(*obs.shape[:-1], self.max_obstacles, OBSTACLE_FEATURES)
+
 
 def observation_size(max_neighbours: int, max_obstacles: int) -> int:
     """Length of the flat observation: own state (2), K neighbours, K_o beta-agents, target (:class:`FlatLayout`)."""

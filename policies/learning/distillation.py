@@ -16,9 +16,9 @@ its own, whatever was applied), the data set grows and the student is trained on
 Safety fine-tuning (``safety_steps``, after the last round): Adam steps on all the data (5% held out) of the
 imitation loss plus ``safety_weight`` times a safety term, :func:`predicted_intrusion`: how far the student's
 input, held for ``safety_horizon`` steps of eq. 30 with every sensed neighbour moving on at its sensed velocity,
-brings a neighbour inside ``safety_radius``. Close encounters are a few in a thousand samples, so the mean squared
-error alone averages NLDMPF's hard evasive inputs away; this term uses the known dynamics to make those errors
-cost.
+brings a neighbour inside ``safety_radius`` (and, with ``safety_obstacle_radius`` > 0, the robot within that of a
+sensed obstacle). Close encounters are a few in a thousand samples, so the mean squared error alone averages
+NLDMPF's hard evasive inputs away; this term uses the known dynamics to make those errors cost.
 
 From Python (the episodes one after another; ``experiments.distill`` maps them over a Ray sweep instead)::
 
@@ -141,6 +141,9 @@ class DistillConfig:
     safety_weight: float = 100.0
     safety_radius: float = 2.0
     """r_s of :func:`predicted_intrusion` [m] (twice ``flockenv.metrics.SAFETY_RADIUS``)."""
+    safety_obstacle_radius: float = 0.0
+    """r_o of :func:`predicted_intrusion`'s obstacle term [m]: the fine-tuning also makes an input cost that is
+    predicted to bring the robot within r_o of a sensed obstacle (0: no obstacle term, neighbours only)."""
     safety_horizon: int = 5
     """Steps of eq. 30 that :func:`predicted_intrusion` looks ahead (5 x 0.3 s)."""
     safety_learning_rate: float = 1e-4
@@ -180,7 +183,7 @@ class DistillConfig:
         for name in ("beta0", "beta_decay"):
             setattr(self, name, real(name, getattr(self, name), low=0.0, high=1.0))
         for name in ("min_separation", "obstacle_jitter", "start_clearance", "safety_weight", "safety_radius",
-                     "safety_learning_rate"):
+                     "safety_obstacle_radius", "safety_learning_rate"):
             setattr(self, name, real(name, getattr(self, name), nonnegative=True))
         self.learning_rate = real("learning_rate", self.learning_rate, positive=True)
         self.validation = real("validation", self.validation, low=0.0, high=0.5, open_low=True, open_high=True)
@@ -318,14 +321,22 @@ def load_data(files: list[Path], target: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, radius: float,
-                        horizon: int) -> Any:
+                        horizon: int, max_obstacles: int = 0, obstacle_radius: float = 0.0) -> Any:
     """How far a robot's input is predicted to bring its neighbours inside ``radius``: for flat observations
     ``obs`` (B, D) (raw, not normalised) and inputs ``u`` (B, 2) (torch tensors), ``sum_{k=1..H} sum_j mask_j
     relu(radius - |p_j(k) - q(k)|)^2`` (B,), where q(k) follows ``horizon`` forward-Euler steps of eq. 30
     (:meth:`flockenv.dynamics.Unicycle.next_components`) from the robot's own (v, omega) under ``u`` held and
     saturated to ``model.u_max`` (its gradient passed straight through the saturation), and each sensed neighbour
     j moves on at its sensed velocity, all in the robot's body frame at k = 0 (the flat observation's, read
-    through :class:`flockenv.observations.FlatLayout`)."""
+    through :class:`flockenv.observations.FlatLayout`).
+
+    With ``obstacle_radius`` r_o > 0 (and the observation's ``max_obstacles`` K_o beta-agent slots) also how far it
+    brings the robot within r_o of an obstacle: ``+ sum_k sum_o mask_o relu(r_o - (|b_o| - q(k) . b_o / |b_o|))^2``
+    with b_o the sensed beta-agent (the nearest point of obstacle o's boundary, Sec. 3.3) and ``|b_o| - q . b_o /
+    |b_o|`` the robot's distance from the boundary's tangent at b_o (negated for a robot inside the obstacle, which
+    the beta-agent's scaled spacing tells, so that the term drives it out). A circular obstacle lies beyond its
+    tangent, so the term is zero only if the robot keeps r_o from every sensed obstacle (conservative: it also
+    counts a pass beside the obstacle that crosses the tangent line)."""
     import torch
 
     high = torch.tensor(model.u_max, dtype=u.dtype, device=u.device)
@@ -343,6 +354,18 @@ def predicted_intrusion(obs: Any, u: Any, model: Unicycle, max_neighbours: int, 
         rel = p + nb_velocity * (k * model.dt) - x[:, None, 0:2]
         dist = torch.sqrt(torch.sum(rel**2, dim=-1) + 1e-12)
         total = total + torch.sum(mask * torch.relu(radius - dist) ** 2, dim=-1)
+    if obstacle_radius > 0 and max_obstacles > 0:
+        ob = FlatLayout(max_neighbours, max_obstacles).obstacle_rows(obs)
+        b, b_mask = ob[..., layout.OB_POSITION], ob[..., layout.OB_MASK]
+        b_norm = torch.sqrt(torch.sum(b**2, dim=-1) + 1e-12)
+        # the outward side: away from b_o, or towards it from inside the obstacle (|q - q_o| - r < 0: the scaled
+        # spacing (|q - q_o| - r - d_beta) / d_beta below -1)
+        outward = torch.where(ob[..., layout.OB_SPACING] < -1.0, -1.0, 1.0)
+        x = torch.cat([obs.new_zeros((len(obs), 3)), own], dim=-1)
+        for _ in range(horizon):
+            x = torch.stack(model.next_components(x, u), dim=-1)  # eq. 30, as above
+            gap = outward * (b_norm - torch.sum(x[:, None, 0:2] * b, dim=-1) / b_norm)  # signed, from the tangent
+            total = total + torch.sum(b_mask * torch.relu(obstacle_radius - gap) ** 2, dim=-1)
     return total
 
 
@@ -353,7 +376,8 @@ def intrusion_excess(obs: Any, u: Any, u_expert: Any, model: Unicycle, cfg: Dist
     import torch
 
     def intrusion(inputs: Any) -> Any:
-        return predicted_intrusion(obs, inputs, model, cfg.max_neighbours, cfg.safety_radius, cfg.safety_horizon)
+        return predicted_intrusion(obs, inputs, model, cfg.max_neighbours, cfg.safety_radius, cfg.safety_horizon,
+                                   cfg.max_obstacles, cfg.safety_obstacle_radius)
 
     return torch.relu(intrusion(u) - intrusion(u_expert))
 
@@ -387,7 +411,7 @@ def fit_student(policy: Any, stats: ObsStats, x: np.ndarray, y: np.ndarray, cfg:
         if cfg.safety_loss == "excess":
             return torch.mean(intrusion_excess(raw[rows], u, yt[rows], safety_model, cfg))
         return torch.mean(predicted_intrusion(raw[rows], u, safety_model, cfg.max_neighbours, cfg.safety_radius,
-                                              cfg.safety_horizon))
+                                              cfg.safety_horizon, cfg.max_obstacles, cfg.safety_obstacle_radius))
 
     policy.set_training_mode(True)
     losses, safety_values = [], []
@@ -506,6 +530,8 @@ def safety_finetune(policy: Any, stats: ObsStats, files: list[Path], data: tuple
     settings = {name: getattr(cfg, name) for name in ("safety_steps", "safety_loss", "safety_weight", "safety_radius",
                                                       "safety_horizon", "safety_learning_rate", "target",
                                                       "batch_size", "validation", "max_neighbours", "seed")}
+    if cfg.safety_obstacle_radius > 0:  # (absent by default: an earlier fine-tuning, without the key, still resumes)
+        settings["safety_obstacle_radius"] = cfg.safety_obstacle_radius
     wanted = {"data": [f.stem for f in files], "settings": settings, "source_sha256": source_sha256}
     if resume and path.exists() and path.with_suffix(".json").exists():
         policy_, _, _, stored = read_student(path)

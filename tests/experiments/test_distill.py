@@ -10,6 +10,7 @@ pytest.importorskip("stable_baselines3")
 import flockenv  # noqa: E402
 from experiments import compare, distill, train_rl  # noqa: E402
 from flockenv.dynamics import make_dynamics  # noqa: E402
+from flockenv.observations import FlatLayout  # noqa: E402
 from policies.learned import RandomPolicy, ZeroPolicy  # noqa: E402
 from policies.learning import distillation  # noqa: E402
 from policies.rollout import run_episode  # noqa: E402
@@ -99,6 +100,7 @@ def test_ship_writes_only_into_a_source_checkout_over_shipped_students(tmp_path)
             distill.ship_target("obstacles", folder)
 
 
+@pytest.mark.filterwarnings("ignore:robots start inside an obstacle")  # (some random starts of the obstacle term's)
 def test_predicted_intrusion_by_hand_and_against_eq30():
     import torch
 
@@ -118,6 +120,54 @@ def test_predicted_intrusion_by_hand_and_against_eq30():
     loss = distillation.predicted_intrusion(torch.from_numpy(obs[:1]), beyond, model, 6, 2.0, 5).sum()
     loss.backward()
     assert loss.item() > 0.29 and beyond.grad[0, 0] > 0  # ... its gradient still says: less force is safer
+
+    # The obstacle term by hand: beta-agents 2 m straight ahead (sensed), 2 m behind (sensed) and 1 m to the left
+    # (not sensed): coasting at 1 m/s, q(k) = (0.3 k, 0) -> the gap to the first one's tangent 2 - 0.3 k
+    ahead = np.zeros((2, 50), dtype=np.float32)
+    ahead[:, 0] = 1.0
+    layout = FlatLayout(6, 2)
+    rows = layout.obstacle_rows(ahead)  # (a view: the beta-agent slots of ``ahead``)
+    rows[:, 0, layout.OB_POSITION], rows[:, 0, layout.OB_MASK] = [2.0, 0.0], 1.0
+    rows[1, 1, layout.OB_POSITION], rows[1, 1, layout.OB_MASK] = [-2.0, 0.0], 1.0
+    left = ahead.copy()
+    layout.obstacle_rows(left)[:, 0, layout.OB_POSITION], layout.obstacle_rows(left)[:, 0, layout.OB_MASK] = \
+        [0.0, 1.0], 0.0
+    coast = torch.zeros((2, 2))
+    obstacle = distillation.predicted_intrusion(torch.from_numpy(ahead), coast, model, 6, 2.0, 3, 2, 2.0)
+    np.testing.assert_allclose(obstacle.numpy(), [0.3**2 + 0.6**2 + 0.9**2] * 2, atol=1e-5)  # behind: no cost
+    none = distillation.predicted_intrusion(torch.from_numpy(left), coast, model, 6, 2.0, 3, 2, 2.0)
+    np.testing.assert_allclose(none.numpy(), [0.0, 0.0], atol=1e-6)
+    off = distillation.predicted_intrusion(torch.from_numpy(ahead), coast, model, 6, 2.0, 3, 2, 0.0)
+    np.testing.assert_allclose(off.numpy(), [0.0, 0.0], atol=1e-6)  # r_o = 0: neighbours only
+    inside = ahead[:1].copy()  # the robot 0.5 m inside an obstacle whose boundary point is 0.5 m behind it
+    rows = layout.obstacle_rows(inside)
+    rows[0, 0, layout.OB_POSITION], rows[0, 0, layout.OB_SPACING], rows[0, 0, layout.OB_MASK] = [-0.5, 0.0], -1.1, 1
+    stay = distillation.predicted_intrusion(torch.from_numpy(inside), coast[:1], model, 6, 2.0, 2, 2, 1.0)
+    # gap -(0.5 + 0.3 k) (inside, moving further in): (1 + 0.5 + 0.3)^2 + (1 + 0.5 + 0.6)^2
+    np.testing.assert_allclose(stay.numpy(), [1.8**2 + 2.1**2], atol=1e-5)
+    # ... and against eq. 30 in the world frame (flockenv.dynamics): the tangent's gap is at most the distance to a
+    # circular obstacle, the same for a robot heading at its centre
+    rng, costs = np.random.default_rng(0), []
+    for heading_at_centre in (True, False, False, False, False):
+        psi = np.pi / 2 if heading_at_centre else rng.uniform(-3, 3)
+        x0 = np.array([[3.0, -2.6, psi, rng.uniform(0.5, 1.0), 0.0]]) if heading_at_centre else \
+            np.array([[rng.uniform(-3, 3), rng.uniform(-3, 3), psi, rng.uniform(-1, 1), rng.uniform(-0.3, 0.3)]])
+        env = flockenv.parallel_env(scenario="obstacles", n_agents=1, initial_states=x0, obstacles=[[3.0, 0.0, 2.0]],
+                                    init_low=[-5, -5], init_high=[5, 5])
+        env.reset(seed=0)
+        flat = env.flat_observations(6, 2)[env.agents[0]][None]
+        ui = np.zeros(2) if heading_at_centre else rng.uniform(-1, 1, 2)
+        x, true = x0.copy(), 0.0
+        for _ in range(4):
+            x = model.step(x, ui[None])
+            true += max(0.0, 1.0 - (np.hypot(x[0, 0] - 3.0, x[0, 1]) - 2.0)) ** 2
+        got = distillation.predicted_intrusion(torch.from_numpy(flat), torch.tensor(ui[None], dtype=torch.float32),
+                                               model, 6, 2.0, 4, 2, 1.0).item()
+        if heading_at_centre:
+            assert true > 0 and got == pytest.approx(true, rel=1e-4)
+        assert got >= true - 1e-5
+        costs.append(true)
+    assert sum(c > 0 for c in costs) >= 3  # not a comparison of zeros
 
     # Against flockenv.dynamics (eq. 30) in the world frame: robot 0 holds u, robot 1 coasts (omega = 0, u = 0)
     rng, hits = np.random.default_rng(3), 0

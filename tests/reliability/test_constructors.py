@@ -523,7 +523,8 @@ def distill_fields() -> list[Field]:
         Field("max_obstacles", st.integers(0, 4), slots_ok("max_obstacles")),
         positive("learning_rate", 1e-5, 1e-2),
         Field("validation", st.floats(0.01, 0.49), lambda v: finite(v) and 0 < v < 0.5),
-        *[nonnegative(name, 10.0) for name in ("safety_weight", "safety_radius", "safety_learning_rate")],
+        *[nonnegative(name, 10.0) for name in ("safety_weight", "safety_radius", "safety_obstacle_radius",
+                                               "safety_learning_rate")],
         mapping("extra_scenario", [{}, {"d": 6.5}]),
         mapping("nldmpf", [{}, {"qp_solver": "batched"}]),
     ]
