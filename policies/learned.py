@@ -71,6 +71,8 @@ class SB3Policy(FlockingPolicy):
                  clip_obs: float = 10.0, epsilon: float = 1e-8, name: str | None = None) -> None:
         super().__init__()
         self.sb3_model = model
+        self._needs_torch = bool(getattr(model, "needs_torch", True))  # (looked up once: a missing attribute of a
+        # torch Module costs 2.5 us per lookup; False for a student's numpy actor, policies.student.NumpyActor)
         self.obs_rms = obs_rms
         self.clip_obs = float(clip_obs)
         self.epsilon = float(epsilon)
@@ -170,7 +172,7 @@ class SB3Policy(FlockingPolicy):
         """The deterministic inputs (M, m) for M flat observations (M, D), as float32 (no env needed: e.g. a
         DAgger student acting on ``FlockingEnv.flat_observations()``; ``agents`` is not read)."""
         observations = np.asarray(observations, dtype=np.float32)
-        if getattr(self.sb3_model, "needs_torch", True):
+        if self._needs_torch:
             with _torch_threads(1 if len(observations) < ONE_THREAD_BELOW else None):
                 actions, _ = self.sb3_model.predict(self.normalize(observations), deterministic=True)
         else:  # a student's numpy actor (policies.student.NumpyActor)
