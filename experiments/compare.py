@@ -454,12 +454,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--workers and --address run a --seeds or --perturb study; a single comparison is one run "
                      "per policy")
     args.policies = args.policies or ["nldmpf", "olfati-saber"]
-    if args.nldmpf_actors is not None and not any(
-            split_spec(spec)[1].removeprefix(registry.SHIELD_PREFIX) in ("nldmpf", *registry.NLDMPF_NAMES)
-            for spec in args.policies):
+    bases = [split_spec(spec)[1].removeprefix(registry.SHIELD_PREFIX) for spec in args.policies]  # the policies
+    if args.nldmpf_actors is not None and not any(base in registry.NLDMPF_NAMES for base in bases):
         parser.error("--nldmpf-actors plays NLDMPF's rows on Ray actors, and --policies has none")
-    if args.nldmpf_actors is not None and (args.qp_solver != "batched" or args.solver != "exact" or any(
-            split_spec(spec)[1].removeprefix(registry.SHIELD_PREFIX) == "nldmpf-original" for spec in args.policies)):
+    if args.nldmpf_actors is not None and (args.qp_solver != "batched" or args.solver != "exact"
+                                           or "nldmpf-original" in bases):
         parser.error("--nldmpf-actors needs NLDMPF's batched backend (--qp-solver batched, the exact solver): "
                      "Clarabel's persistent solvers make an agent's solution depend on the QPs its process solved "
                      "before, so its agents split over processes would not give one process's run")

@@ -388,20 +388,20 @@ class SwarmCore:
             terms = np.zeros((len(TERM_NAMES), self.n_rows))
         # per-row entries from Python lists (indexing numpy arrays element by element is slow at large N)
         columns = [nbrs.degree.tolist(), saturated.tolist(), self.saturation_count.tolist(), *terms.tolist()]
-        if self.n_rows <= SMALL_INFO_ROWS:  # row by row (the same dicts; measured faster for a few rows)
-            # A row has one value per key of ROW_INFO_KEYS (the columns above), so its zip is not strict: a keyword
-            # argument to zip costs about 0.5 us a call, 3% of a step of 8 robots (measured: 14.3 against 18.9 us).
-            if names is not None and self.n_swarms == 1:  # a ParallelEnv's infos, built in place
-                swarm, infos = per_swarm[0], {}
-                for name, row in zip(names, zip(*columns, strict=True), strict=True):
-                    infos[name] = info = swarm.copy()
-                    info.update(zip(ROW_INFO_KEYS, row))  # noqa: B905 (see above)
-                return infos
-            rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
+        small = self.n_rows <= SMALL_INFO_ROWS  # row by row (the same dicts; measured faster for a few rows)
+        # A row has one value per key of ROW_INFO_KEYS (the columns above), so its zip is not strict: a keyword
+        # argument to zip costs about 0.5 us a call, 3% of a step of 8 robots (measured: 14.3 against 18.9 us).
+        if small and names is not None and self.n_swarms == 1:  # a ParallelEnv's infos, built in place
+            swarm, infos = per_swarm[0], {}
+            for name, row in zip(names, zip(*columns, strict=True), strict=True):
+                infos[name] = info = swarm.copy()
+                info.update(zip(ROW_INFO_KEYS, row))  # noqa: B905 (see above)
+            return infos
+        rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]  # each swarm's N rows
+        if small:
             for info, row in zip(rows, zip(*columns, strict=True), strict=True):
                 info.update(zip(ROW_INFO_KEYS, row))  # noqa: B905 (see above)
         else:
-            rows = [swarm.copy() for swarm in per_swarm for _ in range(N)]
             for key, column in zip(ROW_INFO_KEYS, columns, strict=True):  # one entry per key: the columns above
                 for info, value in zip(rows, column, strict=True):
                     info[key] = value

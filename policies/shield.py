@@ -65,6 +65,9 @@ ENV_INFO_KEYS = ("shield_active", "shield_infeasible", "shield_proposed_force", 
                  "shield_correction_force", "shield_correction_torque")
 """What :class:`ShieldedEnv` adds to every agent's info (at reset too, zeros): the action proposed and the
 correction the shield added to it (applied = proposed + correction), as numbers."""
+_ZERO_INFO = {"shield_active": False, "shield_infeasible": False, "shield_proposed_force": 0.0,
+              "shield_proposed_torque": 0.0, "shield_correction_force": 0.0, "shield_correction_torque": 0.0}
+"""The :data:`ENV_INFO_KEYS` entries at a reset (nothing proposed, nothing changed)."""
 PENALTY_INFO_KEY = "shield_penalty"
 """With a ``correction_penalty`` w > 0, each agent's info also holds the penalty subtracted from its reward this step,
 w |applied - proposed|^2 (:class:`ShieldedEnv`, :class:`ShieldedVecEnv`)."""
@@ -678,10 +681,8 @@ class ShieldedEnv(BaseParallelWrapper):
         observations, infos = self.env.reset(seed=seed, options=options)
         self._stats = ShieldStats()
         self.last_proposed = self.last_correction = None
-        zeros = {"shield_active": False, "shield_infeasible": False, "shield_proposed_force": 0.0,
-                 "shield_proposed_torque": 0.0, "shield_correction_force": 0.0, "shield_correction_torque": 0.0}
         for agent in infos:
-            infos[agent].update(zeros)
+            infos[agent].update(_ZERO_INFO)
         return observations, infos
 
     def step(self, actions: dict[str, Any]):
@@ -732,10 +733,6 @@ class ShieldedEnv(BaseParallelWrapper):
 
 
 # ---------------------------------------------------------------- the VecEnv wrapper (SB3)
-
-_VEC_ZEROS = {"shield_active": False, "shield_infeasible": False, "shield_proposed_force": 0.0,
-              "shield_proposed_torque": 0.0, "shield_correction_force": 0.0, "shield_correction_torque": 0.0}
-
 
 def _shielded_vec_env_class() -> type:
     """Builds :class:`ShieldedVecEnv` on first use: it subclasses SB3's ``VecEnvWrapper``, and importing
@@ -805,7 +802,7 @@ def _shielded_vec_env_class() -> type:
             """(B N, 2) applied - proposed at the last step."""
             self.last_result: ShieldResult | None = None
             """The filter's result of the last step, all B N rows (:class:`ShieldResult`)."""
-            self.reset_infos = [dict(_VEC_ZEROS) for _ in range(self.num_envs)]
+            self.reset_infos = [dict(_ZERO_INFO) for _ in range(self.num_envs)]
 
         def reset(self) -> Any:
             observations = self.venv.reset()
@@ -814,7 +811,7 @@ def _shielded_vec_env_class() -> type:
             self._episode_active[:] = 0
             self._episode_sq[:] = 0.0
             self.last_proposed = self.last_applied = self.last_correction = self.last_result = None
-            self.reset_infos = [{**info, **_VEC_ZEROS} for info in self.venv.reset_infos]
+            self.reset_infos = [{**info, **_ZERO_INFO} for info in self.venv.reset_infos]
             return observations
 
         def sensed(self) -> dict[str, np.ndarray]:
@@ -877,7 +874,7 @@ def _shielded_vec_env_class() -> type:
                     if episode is not None:
                         episode["shield_active"] = int(self._episode_active[r])
                         episode["shield_correction_sq"] = float(self._episode_sq[r])
-                    self.reset_infos[r] = {**self.venv.reset_infos[r], **_VEC_ZEROS}
+                    self.reset_infos[r] = {**self.venv.reset_infos[r], **_ZERO_INFO}
                 self._episode_active[dones] = 0
                 self._episode_sq[dones] = 0.0
             return observations, rewards, dones, infos
